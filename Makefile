@@ -1,0 +1,18 @@
+# Quick start: `make render` (the main job) and `make test`. Both set themselves up first.
+.PHONY: setup test render lint
+
+VENV := .venv
+PY := $(VENV)/bin/python
+
+setup:
+	@bash tools/setup.sh
+
+test: setup
+	$(PY) -m pytest -q
+
+render: setup
+	$(VENV)/bin/crowd render
+
+lint: setup
+	$(PY) -m pip install -q ruff
+	$(VENV)/bin/ruff check crowd tests tools benchmarks

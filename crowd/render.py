@@ -1,0 +1,66 @@
+"""`crowd render`: one template, posed by the numpy reference at one time, drawn offscreen."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .camera import Camera
+from .template import Template
+
+
+@dataclass
+class Frame:
+    """A posed template and the picture of it.
+
+    positions : (V, 3) float64 posed vertices; camera : the camera that drew them;
+    rgb : (H, W, 3) uint8; coverage : (H, W) bool.
+    """
+
+    positions: np.ndarray
+    camera: Camera
+    rgb: np.ndarray
+    coverage: np.ndarray
+
+
+def pick_clip(template: Template, clip: str | None) -> str | None:
+    """'none' -> bind pose; None -> 'walk' when present, else the first clip, else bind pose."""
+    if clip == "none":
+        return None
+    if clip is not None:
+        template.clip(clip)  # KeyError listing the clips if absent
+        return clip
+    names = [c.name for c in template.clips]
+    if "walk" in names:
+        return "walk"
+    return names[0] if names else None
+
+
+def render_frame(template: Template, clip: str | None, time: float,
+                 size: tuple[int, int], view: str = "three_quarter") -> Frame:
+    """Pose `template` with `clip` at `time` seconds and draw it framed in a picture."""
+    from .gpu.offscreen import render_meshes
+    from .skinning import pose_template
+
+    posed = pose_template(template, clip, np.array([time]))
+    pos, nrm = posed.positions[0], posed.normals[0]
+    cam = Camera.framing(pos, size[0], size[1], view=view)
+    pic = render_meshes(pos, nrm, template.triangles, cam)
+    return Frame(pos, cam, pic.rgb, pic.coverage)
+
+
+def render_template(template: str | Path | None = None, clip: str | None = None,
+                    time: float = 0.0, size: tuple[int, int] = (800, 1000),
+                    view: str = "three_quarter", out: str | Path = "out/render.png") -> Path:
+    """Load (or take the default mannequin), render, write the PNG atomically; returns its
+    path."""
+    from . import gltf_io
+    from .png import write_png
+    from .resources import default_template_path
+
+    path = Path(template) if template is not None else default_template_path("female")
+    tpl = gltf_io.load(path)
+    frame = render_frame(tpl, pick_clip(tpl, clip), time, size, view)
+    return write_png(out, frame.rgb)
