@@ -1,0 +1,875 @@
+"""glTF 2.0 skinned characters in and out: `load` a .glb/.gltf into a Template, `save` a .glb.
+
+Files are untrusted input. The GLB container and the buffers are read here rather than by
+pygltflib, whose reader neither bounds-checks GLB chunks nor restricts buffer URIs: only data:
+URIs and files inside the glTF file's folder are read (no network, no `..`, no symbolic link
+out of the folder), and every byte range an accessor names is checked against the bytes that
+are really there before an array is made. The JSON is read as plain dicts and each field used
+is type-checked, so a bad file raises GltfError naming the file, the glTF field
+(``meshes[0].primitives[1].mode``) and what was expected, instead of an IndexError deep inside.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import contextlib
+import heapq
+import json
+import os
+import struct
+import tempfile
+import urllib.parse
+import warnings
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from crowd import __version__
+from crowd.errors import GltfError
+from crowd.mesh import vertex_normals
+from crowd.template import INTERPOLATIONS, PATH_WIDTH, PATHS, Channel, Clip, Template
+from crowd.transforms import decompose_trs, from_gltf, to_gltf, trs_matrix
+
+MAX_FILE_BYTES = 1 << 30  # bytes; a .glb, .gltf or .bin file larger than this is refused unread
+MAX_ELEMENTS = 1 << 26  # elements of an accessor with no bufferView (zeros plus sparse values)
+WEIGHT_SUM_TOL = 1e-5  # |sum of a vertex's weights - 1| above which it counts as unnormalised
+MATRIX_TOL = 1e-5  # residual of a node matrix re-built from its TRS, relative to its largest entry
+
+BYTE, UNSIGNED_BYTE, SHORT, UNSIGNED_SHORT, UNSIGNED_INT, FLOAT = 5120, 5121, 5122, 5123, 5125, 5126
+ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
+TRIANGLES = 4
+
+_DTYPES = {BYTE: "<i1", UNSIGNED_BYTE: "<u1", SHORT: "<i2", UNSIGNED_SHORT: "<u2",
+           UNSIGNED_INT: "<u4", FLOAT: "<f4"}
+_COMPONENT_NAMES = {BYTE: "byte", UNSIGNED_BYTE: "unsigned byte", SHORT: "short",
+                    UNSIGNED_SHORT: "unsigned short", UNSIGNED_INT: "unsigned int", FLOAT: "float"}
+# MAT2/MAT3 of 1- and 2-byte components have padded columns; no accessor read here is of those
+# types, so they are recognised (for the message) but never laid out.
+_WIDTHS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+_MODE_NAMES = ["POINTS", "LINES", "LINE_LOOP", "LINE_STRIP", "TRIANGLES", "TRIANGLE_STRIP",
+               "TRIANGLE_FAN"]
+
+# Allowed (componentType, normalized) pairs for each use, from the glTF 2.0 specification.
+_FLOAT = {(FLOAT, False)}
+_INDEX = {(UNSIGNED_BYTE, False), (UNSIGNED_SHORT, False), (UNSIGNED_INT, False)}
+_JOINT = {(UNSIGNED_BYTE, False), (UNSIGNED_SHORT, False)}
+_WEIGHT = {(FLOAT, False), (UNSIGNED_BYTE, True), (UNSIGNED_SHORT, True)}
+_ROTATION = {(FLOAT, False), (BYTE, True), (UNSIGNED_BYTE, True), (SHORT, True),
+             (UNSIGNED_SHORT, True)}
+
+
+class GltfWarning(UserWarning):
+    """A file that loads, but not exactly as written (weights renormalised, channels dropped)."""
+
+
+_MISSING = object()
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _kind(ctype: int, normalized: bool) -> str:
+    name = _COMPONENT_NAMES.get(ctype, str(ctype))
+    return f"normalised {name}" if normalized else name
+
+
+class _Reader:
+    """The JSON of one glTF file and lazy, checked access to its buffers and accessors."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._bin: memoryview | None = None
+        self._buffers: dict[int, memoryview] = {}
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise self.fail("file", f"{size} bytes; files over {MAX_FILE_BYTES} are refused")
+        data = path.read_bytes()
+        text = self._split_glb(data) if data[:4] == b"glTF" else memoryview(data)
+        try:
+            doc = json.loads(bytes(text).decode("utf-8-sig"))
+        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+            raise self.fail("JSON", f"not valid UTF-8 JSON ({exc})") from None
+        if not isinstance(doc, dict):
+            raise self.fail("JSON", f"top level is {type(doc).__name__}, expected an object")
+        self.doc = doc
+        asset = doc.get("asset")
+        version = asset.get("version") if isinstance(asset, dict) else None
+        if not (isinstance(version, str) and version.startswith("2.")):
+            raise self.fail("asset.version", f"{version!r}, expected '2.0'")
+        required = doc.get("extensionsRequired", [])
+        if required:
+            raise self.fail("extensionsRequired", f"{required}: no extension is implemented, "
+                                                  "and the file cannot be read without these")
+
+    def fail(self, field: str, message: str) -> GltfError:
+        return GltfError(self.path, field, message)
+
+    def _split_glb(self, data: bytes) -> memoryview:
+        """Check the GLB header and chunks; keep the BIN chunk; return the JSON chunk."""
+        if len(data) < 12:
+            raise self.fail("GLB header", f"{len(data)} bytes, a header is 12")
+        _, version, length = struct.unpack_from("<4sII", data)
+        if version != 2:
+            raise self.fail("GLB header", f"container version {version}, expected 2")
+        if length != len(data):
+            raise self.fail("GLB header", f"declares {length} bytes, the file has {len(data)}")
+        chunks = []
+        pos = 12
+        while pos < len(data):
+            if pos + 8 > len(data):
+                raise self.fail(f"GLB chunk {len(chunks)}", f"header truncated at byte {pos}")
+            size, ctype = struct.unpack_from("<I4s", data, pos)
+            start, end = pos + 8, pos + 8 + size
+            if end > len(data):
+                raise self.fail(f"GLB chunk {len(chunks)}", f"{size} bytes from byte {start} "
+                                f"run past the end of the file ({len(data)} bytes)")
+            chunks.append((ctype, memoryview(data)[start:end]))
+            pos = end
+        if not chunks or chunks[0][0] != b"JSON":
+            raise self.fail("GLB chunk 0", "the first chunk must be JSON")
+        # The spec puts the BIN chunk second; chunks of other types are to be ignored.
+        if len(chunks) > 1 and chunks[1][0] == b"BIN\0":
+            self._bin = chunks[1][1]
+        return chunks[0][1]
+
+    # JSON access ---------------------------------------------------------------------------
+
+    def array(self, key: str) -> list:
+        items = self.doc.get(key, [])
+        if not isinstance(items, list):
+            raise self.fail(key, f"expected an array, got {type(items).__name__}")
+        return items
+
+    def item(self, kind: str, index, ref: str) -> dict:
+        """doc[kind][index] for an index found at field `ref`."""
+        items = self.array(kind)
+        if not _is_int(index) or not 0 <= index < len(items):
+            raise self.fail(ref, f"{index!r} is not an index into {kind} ({len(items)} there)")
+        obj = items[index]
+        if not isinstance(obj, dict):
+            raise self.fail(f"{kind}[{index}]", "expected a JSON object")
+        return obj
+
+    def integer(self, obj: dict, key: str, field: str, default=_MISSING, minimum: int = 0) -> int:
+        value = obj.get(key, default)
+        if value is _MISSING:
+            raise self.fail(f"{field}.{key}", "missing")
+        if not _is_int(value) or value < minimum:
+            raise self.fail(f"{field}.{key}", f"{value!r}, expected an integer >= {minimum}")
+        return value
+
+    def numbers(self, obj: dict, key: str, field: str, n: int, default) -> np.ndarray:
+        """A length-n array of finite numbers at obj[key] -> (n,) float64."""
+        value = obj.get(key, default)
+        if (isinstance(value, list) and len(value) == n
+                and all(isinstance(x, int | float) and not isinstance(x, bool) for x in value)):
+            with contextlib.suppress(OverflowError):  # a JSON integer beyond float range
+                arr = np.asarray(value, dtype=np.float64)
+                if np.all(np.isfinite(arr)):
+                    return arr
+        raise self.fail(f"{field}.{key}", f"expected {n} finite numbers, got {value!r:.80}")
+
+    # Binary data ---------------------------------------------------------------------------
+
+    def buffer(self, index, ref: str) -> memoryview:
+        """The first byteLength bytes of buffers[index], read once."""
+        buf = self.item("buffers", index, ref)
+        if index in self._buffers:
+            return self._buffers[index]
+        field = f"buffers[{index}]"
+        length = self.integer(buf, "byteLength", field, minimum=1)
+        uri = buf.get("uri")
+        if uri is None:
+            if index != 0 or self._bin is None:
+                raise self.fail(f"{field}.uri", "missing; only buffers[0] of a .glb with a BIN "
+                                                "chunk may leave it out")
+            data = self._bin
+        elif not isinstance(uri, str):
+            raise self.fail(f"{field}.uri", f"expected a string, got {type(uri).__name__}")
+        elif uri[:5].lower() == "data:":
+            data = memoryview(self._data_uri(uri, f"{field}.uri"))
+        else:
+            data = memoryview(self._file_beside(uri, length, f"{field}.uri"))
+        if len(data) < length:
+            raise self.fail(f"{field}.byteLength", f"{length}, but the data has {len(data)} bytes")
+        self._buffers[index] = data[:length]
+        return self._buffers[index]
+
+    def _data_uri(self, uri: str, field: str) -> bytes:
+        header, comma, payload = uri.partition(",")
+        if not comma or not header.lower().endswith(";base64"):
+            raise self.fail(field, f"{uri[:40]!r}...: only base64 data URIs are supported")
+        try:
+            return base64.b64decode(payload, validate=True)
+        except binascii.Error as exc:
+            raise self.fail(field, f"data URI is not valid base64 ({exc})") from None
+
+    def _file_beside(self, uri: str, length: int, field: str) -> bytes:
+        """Read `length` bytes of a relative URI, which must stay inside the file's folder."""
+        try:
+            split = urllib.parse.urlsplit(uri)
+        except ValueError as exc:
+            raise self.fail(field, f"{uri!r} is not a URI ({exc})") from None
+        if split.scheme or split.netloc:
+            raise self.fail(field, f"{uri!r}: only data: URIs and relative file paths are read "
+                                   "(never the network)")
+        rel = urllib.parse.unquote(split.path)
+        if not rel:
+            raise self.fail(field, f"{uri!r} names no file")
+        if (rel.startswith("/") or "\\" in rel or "\0" in rel
+                or ".." in rel.split("/")):
+            raise self.fail(field, f"{uri!r} leaves the folder of {self.path.name}; only files "
+                                   "in that folder or below it are read")
+        folder = self.path.parent.resolve()
+        try:
+            target = (folder / rel).resolve()
+        except (OSError, RuntimeError) as exc:
+            raise self.fail(field, f"{uri!r} cannot be resolved ({exc})") from None
+        if not target.is_relative_to(folder):
+            raise self.fail(field, f"{uri!r} resolves to {target}, outside {folder} (through a "
+                                   "symbolic link); only files in that folder are read")
+        if not target.is_file():
+            raise self.fail(field, f"{uri!r}: no such file in {folder}")
+        if length > MAX_FILE_BYTES:
+            raise self.fail(field, f"byteLength {length}; files over {MAX_FILE_BYTES} bytes are "
+                                   "refused")
+        size = target.stat().st_size
+        if size < length:
+            raise self.fail(field, f"{uri!r} has {size} bytes, byteLength says {length}")
+        with open(target, "rb") as fh:
+            return fh.read(length)
+
+    def _elements(self, ref: dict, field: str, count: int, dtype: np.dtype, width: int, *,
+                  strided: bool) -> np.ndarray:
+        """count elements of `width` components from the bufferView and byteOffset named in
+        `ref` (an accessor, or sparse indices/values) -> (count, width), native byte order."""
+        view_index = ref.get("bufferView")
+        view = self.item("bufferViews", view_index, f"{field}.bufferView")
+        byte_offset = self.integer(ref, "byteOffset", field, default=0)
+        vfield = f"bufferViews[{view_index}]"
+        data = self.buffer(view.get("buffer"), f"{vfield}.buffer")
+        start = self.integer(view, "byteOffset", vfield, default=0)
+        length = self.integer(view, "byteLength", vfield, minimum=1)
+        if start + length > len(data):
+            raise self.fail(f"{vfield}.byteLength", f"bytes {start}..{start + length} run past "
+                            f"the end of buffers[{view['buffer']}] ({len(data)} bytes)")
+        elem = dtype.itemsize * width
+        stride = elem
+        if "byteStride" in view:
+            if not strided:
+                raise self.fail(f"{vfield}.byteStride", f"must not be set: {field} is packed")
+            stride = self.integer(view, "byteStride", vfield, minimum=4)
+            if stride > 252 or stride % 4 or stride < elem:
+                raise self.fail(f"{vfield}.byteStride", f"{stride}; expected a multiple of 4 in "
+                                f"[{max(4, elem)}, 252] for elements of {elem} bytes")
+        need = byte_offset + stride * (count - 1) + elem
+        if need > length:
+            raise self.fail(f"{field}.count", f"{count} elements of {elem} bytes, {stride} apart, "
+                            f"from byteOffset {byte_offset} need {need} bytes; {vfield} has "
+                            f"{length}")
+        arr = np.ndarray((count, width), dtype=dtype, buffer=data[start:start + length],
+                         offset=byte_offset, strides=(stride, dtype.itemsize))
+        return arr.astype(dtype.newbyteorder("="))
+
+    def accessor(self, index, ref: str, types: tuple[str, ...],
+                 allowed: set[tuple[int, bool]]) -> np.ndarray:
+        """Read the accessor that field `ref` points at, for a use that takes `types` and
+        `allowed` (componentType, normalized) pairs.
+
+        Returns (count, width): float64 for float and normalised components (normalisation
+        applied: c / (2^n - 1) unsigned, max(c / (2^(n-1) - 1), -1) signed), otherwise the
+        file's integer dtype. Sparse substitution is applied.
+        """
+        acc = self.item("accessors", index, ref)
+        field = f"accessors[{index}]"
+        ctype = acc.get("componentType")
+        if not _is_int(ctype) or ctype not in _DTYPES:
+            raise self.fail(f"{field}.componentType",
+                            f"{ctype!r} is not a glTF component type ({sorted(_DTYPES)})")
+        atype = acc.get("type")
+        if not isinstance(atype, str) or atype not in _WIDTHS:
+            raise self.fail(f"{field}.type", f"{atype!r} is not a glTF accessor type "
+                                             f"({', '.join(_WIDTHS)})")
+        if atype not in types:
+            raise self.fail(f"{field}.type", f"{ref} needs {' or '.join(types)}, got {atype}")
+        normalized = acc.get("normalized", False)
+        if not isinstance(normalized, bool):
+            raise self.fail(f"{field}.normalized", f"{normalized!r}, expected true or false")
+        if (ctype, normalized) not in allowed:
+            want = ", ".join(_kind(c, n) for c, n in sorted(allowed))
+            raise self.fail(f"{field}.componentType",
+                            f"{ref} needs {want}; got {_kind(ctype, normalized)}")
+        count = self.integer(acc, "count", field, minimum=1)
+        width = _WIDTHS[atype]
+        dtype = np.dtype(_DTYPES[ctype])
+        if "bufferView" in acc:
+            arr = self._elements(acc, field, count, dtype, width, strided=True)
+        else:
+            if count * width > MAX_ELEMENTS:
+                raise self.fail(f"{field}.count", f"{count} x {width} components without a "
+                                f"bufferView; more than {MAX_ELEMENTS} are refused")
+            arr = np.zeros((count, width), dtype=dtype.newbyteorder("="))
+        if "sparse" in acc:
+            self._apply_sparse(acc["sparse"], arr, dtype, f"{field}.sparse")
+        if ctype == FLOAT:
+            return arr.astype(np.float64)
+        if normalized:
+            top = float(np.iinfo(dtype).max)
+            return np.maximum(arr / top, -1.0)
+        return arr
+
+    def _apply_sparse(self, sparse, arr: np.ndarray, dtype: np.dtype, field: str) -> None:
+        if not isinstance(sparse, dict):
+            raise self.fail(field, "expected a JSON object")
+        count = arr.shape[0]
+        n = self.integer(sparse, "count", field, minimum=1)
+        if n > count:
+            raise self.fail(f"{field}.count", f"{n} substitutions for {count} elements")
+        idx, vals = sparse.get("indices"), sparse.get("values")
+        if not isinstance(idx, dict) or not isinstance(vals, dict):
+            raise self.fail(field, "needs indices and values objects")
+        ictype = idx.get("componentType")
+        if not _is_int(ictype) or (ictype, False) not in _INDEX:
+            raise self.fail(f"{field}.indices.componentType",
+                            f"{ictype!r}, expected unsigned byte, short or int")
+        where = self._elements(idx, f"{field}.indices", n, np.dtype(_DTYPES[ictype]), 1,
+                               strided=False)[:, 0].astype(np.int64)
+        if np.any(np.diff(where) <= 0) or where[-1] >= count:
+            raise self.fail(f"{field}.indices", f"must be strictly increasing and below {count}")
+        arr[where] = self._elements(vals, f"{field}.values", n, dtype, arr.shape[1],
+                                    strided=False)
+
+
+class _Part(NamedTuple):
+    """One primitive's vertices, checked and reduced to four influences."""
+
+    positions: np.ndarray  # (V, 3) float64
+    normals: np.ndarray | None  # (V, 3) float64, or None when the file has none
+    triangles: np.ndarray  # (T, 3) int64, local to this primitive
+    joints: np.ndarray  # (V, 4) int64, skin joint indices
+    weights: np.ndarray  # (V, 4) float64, rows sum to 1
+    off: int  # vertices whose file weights did not sum to 1 within WEIGHT_SUM_TOL
+    worst: float  # max |sum - 1| over this primitive's vertices
+    weights_field: str
+
+
+def _finite(r: _Reader, arr: np.ndarray, field: str, what: str) -> None:
+    bad = np.nonzero(~np.isfinite(arr).all(axis=tuple(range(1, arr.ndim))))[0]
+    if bad.size:
+        raise r.fail(field, f"{bad.size} {what} with NaN or infinite values (first: {bad[0]})")
+
+
+def _primitive(r: _Reader, prim, field: str, num_joints: int, skin_field: str) -> _Part:
+    if not isinstance(prim, dict):
+        raise r.fail(field, "expected a JSON object")
+    mode = prim.get("mode", TRIANGLES)
+    if mode != TRIANGLES:
+        name = _MODE_NAMES[mode] if _is_int(mode) and 0 <= mode < len(_MODE_NAMES) else "unknown"
+        raise r.fail(f"{field}.mode", f"{mode!r} ({name}); only 4 (TRIANGLES) is supported")
+    attrs = prim.get("attributes")
+    if not isinstance(attrs, dict):
+        raise r.fail(f"{field}.attributes", "expected a JSON object")
+    afield = f"{field}.attributes"
+    for name in ("POSITION", "JOINTS_0", "WEIGHTS_0"):
+        if name not in attrs:
+            raise r.fail(f"{afield}.{name}", "missing; a skinned primitive needs POSITION, "
+                                             "JOINTS_0 and WEIGHTS_0")
+    positions = r.accessor(attrs["POSITION"], f"{afield}.POSITION", ("VEC3",), _FLOAT)
+    _finite(r, positions, f"{afield}.POSITION", "vertices")
+    v = positions.shape[0]
+
+    def attribute(name: str, types, allowed) -> np.ndarray:
+        arr = r.accessor(attrs[name], f"{afield}.{name}", types, allowed)
+        if arr.shape[0] != v:
+            raise r.fail(f"{afield}.{name}", f"accessors[{attrs[name]}] has {arr.shape[0]} "
+                                             f"elements; POSITION has {v}")
+        return arr
+
+    normals = None
+    if "NORMAL" in attrs:
+        normals = attribute("NORMAL", ("VEC3",), _FLOAT)
+        _finite(r, normals, f"{afield}.NORMAL", "normals")
+
+    joint_sets, weight_sets = [], []
+    while f"JOINTS_{len(joint_sets)}" in attrs or f"WEIGHTS_{len(joint_sets)}" in attrs:
+        s = len(joint_sets)
+        for name in (f"JOINTS_{s}", f"WEIGHTS_{s}"):
+            if name not in attrs:
+                raise r.fail(f"{afield}.{name}", f"missing; JOINTS_{s} and WEIGHTS_{s} come "
+                                                 "in pairs")
+        joint_sets.append(attribute(f"JOINTS_{s}", ("VEC4",), _JOINT).astype(np.int64))
+        weight_sets.append(attribute(f"WEIGHTS_{s}", ("VEC4",), _WEIGHT))
+    joints = np.concatenate(joint_sets, axis=1)  # (V, 4S): set s in columns 4s..4s+3
+    weights = np.concatenate(weight_sets, axis=1)
+
+    bad = ~np.isfinite(weights) | (weights < 0)
+    if bad.any():
+        k, c = np.argwhere(bad)[0]
+        raise r.fail(f"{afield}.WEIGHTS_{c // 4}",
+                     f"{int(bad.any(axis=1).sum())} vertices have NaN or negative weights "
+                     f"(first: vertex {k}, weight {weights[k, c]}); weights must be >= 0")
+    oob = joints >= num_joints
+    if oob.any():
+        k, c = np.argwhere(oob)[0]
+        raise r.fail(f"{afield}.JOINTS_{c // 4}",
+                     f"vertex {k} uses joint {joints[k, c]}, but {skin_field} has {num_joints}")
+    sums = weights.sum(axis=1)
+    zero = np.nonzero(sums == 0)[0]
+    if zero.size:
+        raise r.fail(f"{afield}.WEIGHTS_0", f"{zero.size} vertices have all weights zero "
+                                            f"(first: vertex {zero[0]}); each needs an influence")
+    deviation = np.abs(sums - 1.0)
+    if weights.shape[1] > 4:
+        # Keep the four largest influences; the stable sort keeps file order among ties.
+        top = np.argsort(-weights, axis=1, kind="stable")[:, :4]
+        weights = np.take_along_axis(weights, top, axis=1)
+        joints = np.take_along_axis(joints, top, axis=1)
+    weights = weights / weights.sum(axis=1, keepdims=True)
+
+    if "indices" in prim:
+        flat = r.accessor(prim["indices"], f"{field}.indices", ("SCALAR",), _INDEX)[:, 0]
+        ifield = f"{field}.indices"
+    else:
+        flat = np.arange(v)
+        ifield = f"{afield}.POSITION"
+    flat = flat.astype(np.int64)
+    if flat.size % 3:
+        raise r.fail(ifield, f"{flat.size} vertices of TRIANGLES is not a multiple of 3")
+    if flat.size and flat.max() >= v:
+        raise r.fail(ifield, f"index {flat.max()} >= vertex count {v}")
+    return _Part(positions, normals, flat.reshape(-1, 3), joints, weights,
+                 int((deviation > WEIGHT_SUM_TOL).sum()), float(deviation.max()),
+                 f"{afield}.WEIGHTS_0")
+
+
+def _skinned_meshes(r: _Reader) -> tuple[int, list[int]]:
+    """(skin index, mesh indices merged into the template), as `load` describes."""
+    nodes = r.array("nodes")
+    chosen = None
+    for i, node in enumerate(nodes):
+        if isinstance(node, dict) and "mesh" in node and "skin" in node:
+            chosen = i
+            break
+    if chosen is None:
+        if not r.array("skins"):
+            raise r.fail("skins", "the file has no skin; crowd needs a skinned mesh")
+        raise r.fail("nodes", "no node has both `mesh` and `skin`; crowd needs a skinned mesh")
+    skin = nodes[chosen]["skin"]
+    r.item("skins", skin, f"nodes[{chosen}].skin")
+    meshes = []
+    for i, node in enumerate(nodes):
+        if isinstance(node, dict) and "mesh" in node and node.get("skin") == skin:
+            r.item("meshes", node["mesh"], f"nodes[{i}].mesh")
+            if node["mesh"] not in meshes:
+                meshes.append(node["mesh"])
+    return skin, meshes
+
+
+def _skin(r: _Reader, index: int, num_nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """-> (joints (J,) int64 file node indices, inverse bind (J, 4, 4) float64)."""
+    skin = r.item("skins", index, "skins")
+    field = f"skins[{index}]"
+    joints = skin.get("joints")
+    if (not isinstance(joints, list) or not joints
+            or not all(_is_int(j) and 0 <= j < num_nodes for j in joints)):
+        raise r.fail(f"{field}.joints", f"expected a non-empty array of node indices below "
+                                        f"{num_nodes}, got {joints!r:.80}")
+    if len(set(joints)) != len(joints):
+        raise r.fail(f"{field}.joints", "lists a node twice")
+    j = len(joints)
+    if "inverseBindMatrices" not in skin:
+        return np.asarray(joints, dtype=np.int64), np.tile(np.eye(4), (j, 1, 1))
+    ref = f"{field}.inverseBindMatrices"
+    flat = r.accessor(skin["inverseBindMatrices"], ref, ("MAT4",), _FLOAT)
+    if flat.shape[0] < j:
+        raise r.fail(ref, f"{flat.shape[0]} matrices for {j} joints")
+    _finite(r, flat, ref, "matrices")
+    return np.asarray(joints, dtype=np.int64), from_gltf(flat[:j])
+
+
+def _hierarchy(r: _Reader, nodes: list, joints: np.ndarray) -> tuple[list[int], np.ndarray]:
+    """Keep the joints and their ancestors, parents first.
+
+    Returns (order, parents): order[i] is the file node index of template node i; parents
+    (M,) int32 in template indices. Among the orders that put parents first, this is the one
+    closest to the file's (a heap pops the lowest ready file index), so a file that already
+    lists parents first keeps its numbering.
+    """
+    parent = [-1] * len(nodes)
+    for i, node in enumerate(nodes):
+        if not isinstance(node, dict):
+            raise r.fail(f"nodes[{i}]", "expected a JSON object")
+        children = node.get("children", [])
+        if not isinstance(children, list):
+            raise r.fail(f"nodes[{i}].children", "expected an array of node indices")
+        for c in children:
+            if not _is_int(c) or not 0 <= c < len(nodes) or c == i:
+                raise r.fail(f"nodes[{i}].children", f"{c!r} is not another node's index")
+            if parent[c] != -1:
+                raise r.fail(f"nodes[{i}].children", f"node {c} is already a child of node "
+                                                     f"{parent[c]}; a node has one parent")
+            parent[c] = i
+    keep: set[int] = set()
+    for j in joints.tolist():
+        chain: list[int] = []
+        k = j
+        while k != -1 and k not in keep:
+            if k in chain:
+                raise r.fail(f"nodes[{k}].children", "the children form a cycle")
+            chain.append(k)
+            k = parent[k]
+        keep.update(chain)
+    kids: dict[int, list[int]] = {k: [] for k in keep}
+    ready = []
+    for k in keep:
+        if parent[k] == -1:
+            ready.append(k)
+        else:
+            kids[parent[k]].append(k)
+    heapq.heapify(ready)
+    order = []
+    while ready:
+        k = heapq.heappop(ready)
+        order.append(k)
+        for c in kids[k]:
+            heapq.heappush(ready, c)
+    new = {k: i for i, k in enumerate(order)}
+    parents = np.array([new[parent[k]] if parent[k] != -1 else -1 for k in order],
+                       dtype=np.int32)
+    return order, parents
+
+
+def _rest_trs(r: _Reader, i: int, node: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rest (translation (3,), rotation xyzw (4,), scale (3,)) of nodes[i], float64."""
+    field = f"nodes[{i}]"
+    if "matrix" not in node:
+        return (r.numbers(node, "translation", field, 3, [0.0, 0.0, 0.0]),
+                r.numbers(node, "rotation", field, 4, [0.0, 0.0, 0.0, 1.0]),
+                r.numbers(node, "scale", field, 3, [1.0, 1.0, 1.0]))
+    if any(k in node for k in ("translation", "rotation", "scale")):
+        raise r.fail(f"{field}.matrix", "set together with translation/rotation/scale; a node "
+                                        "has one or the other")
+    m = from_gltf(r.numbers(node, "matrix", field, 16, None))
+    t, q, s = decompose_trs(m)
+    if np.abs(trs_matrix(t, q, s) - m).max() > MATRIX_TOL * max(1.0, np.abs(m).max()):
+        raise r.fail(f"{field}.matrix", "is not translation * rotation * scale (it has shear "
+                                        "or a projective row), which a Template cannot hold")
+    return t, q, s
+
+
+def _clips(r: _Reader, new_index: dict[int, int], num_nodes: int) -> tuple[list[Clip], int]:
+    """Every animation as a Clip over the kept nodes -> (clips, channels left out).
+
+    Channels on nodes that are not kept are dropped silently: they cannot move the skin.
+    Channels on morph-target weights (or paths an extension defines) are counted, for a warning.
+    """
+    clips = []
+    ignored = 0
+    for a, anim in enumerate(r.array("animations")):
+        afield = f"animations[{a}]"
+        if not isinstance(anim, dict):
+            raise r.fail(afield, "expected a JSON object")
+        samplers, channels = anim.get("samplers", []), anim.get("channels", [])
+        if not isinstance(samplers, list) or not isinstance(channels, list):
+            raise r.fail(afield, "samplers and channels must be arrays")
+        out = []
+        for c, ch in enumerate(channels):
+            cfield = f"{afield}.channels[{c}]"
+            target = ch.get("target") if isinstance(ch, dict) else None
+            if not isinstance(target, dict):
+                raise r.fail(f"{cfield}.target", "expected a JSON object")
+            path = target.get("path")
+            if path not in PATHS or "node" not in target:
+                ignored += 1
+                continue
+            node = target["node"]
+            if not _is_int(node) or not 0 <= node < num_nodes:
+                raise r.fail(f"{cfield}.target.node", f"{node!r} is not a node index")
+            if node not in new_index:
+                continue
+            s = ch.get("sampler")
+            if not _is_int(s) or not 0 <= s < len(samplers) or not isinstance(samplers[s], dict):
+                raise r.fail(f"{cfield}.sampler", f"{s!r} is not an index into "
+                                                  f"{afield}.samplers ({len(samplers)} there)")
+            sfield = f"{afield}.samplers[{s}]"
+            sampler = samplers[s]
+            interpolation = sampler.get("interpolation", "LINEAR")
+            if interpolation not in INTERPOLATIONS:
+                raise r.fail(f"{sfield}.interpolation",
+                             f"{interpolation!r}, expected one of {', '.join(INTERPOLATIONS)}")
+            times = r.accessor(sampler.get("input"), f"{sfield}.input", ("SCALAR",), _FLOAT)
+            times = times[:, 0]
+            if not np.all(np.isfinite(times)) or np.any(np.diff(times) <= 0):
+                raise r.fail(f"{sfield}.input", "key times must be finite and strictly "
+                                                "increasing")
+            width = PATH_WIDTH[path]
+            values = r.accessor(sampler.get("output"), f"{sfield}.output",
+                                (f"VEC{width}",), _ROTATION if path == "rotation" else _FLOAT)
+            per_key = 3 if interpolation == "CUBICSPLINE" else 1
+            if values.shape[0] != per_key * times.size:
+                raise r.fail(f"{sfield}.output", f"{values.shape[0]} values for {times.size} "
+                                                 f"keys; {interpolation} needs {per_key} per key")
+            _finite(r, values, f"{sfield}.output", "values")
+            if per_key == 3:
+                values = values.reshape(times.size, 3, width)
+            out.append(Channel(new_index[node], path, interpolation, times.astype(np.float32),
+                               values.astype(np.float32)))
+        name = anim.get("name")
+        clips.append(Clip(name if isinstance(name, str) and name else f"animation_{a}", out))
+    return clips, ignored
+
+
+def load(path: str | os.PathLike, *, strict: bool = False) -> Template:
+    """Read a skinned character from a .glb or .gltf file.
+
+    The skin is the one of the first node (in file order) that has both `mesh` and `skin`; the
+    meshes of every node with that same skin are merged into one template (vertices
+    concatenated in node then primitive order, indices offset). Other skins and their meshes
+    are left out. A skinned mesh ignores its node's transform (glTF spec), so positions are
+    taken as they are in the file: the skin's joints and inverse bind matrices place them.
+
+    The nodes kept are the skin's joints and all their ancestors (a non-joint node above the
+    skeleton is part of every joint's global transform), ordered parents first; node `matrix`
+    is decomposed into TRS. Absent normals are computed with `crowd.mesh.vertex_normals`;
+    file normals are renormalised. JOINTS_n/WEIGHTS_n sets beyond the first are folded into
+    the four largest influences. Weights are always renormalised; where a vertex's weights as
+    written are off 1 by more than WEIGHT_SUM_TOL a GltfWarning says how many and how far, or,
+    with `strict`, a GltfError is raised instead. Every animation becomes a Clip (named
+    `animation_<i>` when unnamed) with its key times as written, so a clip whose first key is
+    after 0 s holds that key's value before it (glTF clamps); channels on morph-target weights
+    are dropped with a GltfWarning. Morph targets themselves are not read: the base mesh is used.
+
+    Raises GltfError (naming the file and the glTF field) for anything the Template cannot
+    represent faithfully or the file gets wrong: no skinned mesh, non-TRIANGLES primitives,
+    byte ranges past their bufferView or buffer, URIs outside the file's folder or with a
+    scheme other than data:, joint indices outside the skin, NaN/negative/all-zero weights,
+    required extensions. Template.extras is the file's root `extras` object.
+    """
+    path = Path(path)
+    r = _Reader(path)
+    nodes = r.array("nodes")
+    skin_index, mesh_indices = _skinned_meshes(r)
+    skin_joints, inverse_bind = _skin(r, skin_index, len(nodes))
+    parts = []
+    for m in mesh_indices:
+        prims = r.doc["meshes"][m].get("primitives")
+        if not isinstance(prims, list) or not prims:
+            raise r.fail(f"meshes[{m}].primitives", "expected a non-empty array")
+        parts.extend(_primitive(r, prim, f"meshes[{m}].primitives[{p}]", len(skin_joints),
+                                f"skins[{skin_index}].joints") for p, prim in enumerate(prims))
+
+    off = sum(p.off for p in parts)
+    if off:
+        worst = max(p.worst for p in parts)
+        first = next(p for p in parts if p.off)
+        message = (f"{off} of {sum(len(p.positions) for p in parts)} vertices have weights "
+                   f"that do not sum to 1 (max |sum - 1| = {worst:.3g})")
+        if strict:
+            raise r.fail(first.weights_field, message)
+        warnings.warn(f"{path}: {message}; renormalised", GltfWarning, stacklevel=2)
+
+    starts = np.cumsum([0] + [len(p.positions) for p in parts])
+    positions = np.concatenate([p.positions for p in parts])
+    triangles = np.concatenate([p.triangles + s for p, s in zip(parts, starts[:-1], strict=True)])
+    normals = np.zeros_like(positions)
+    have = np.zeros(len(positions), dtype=bool)
+    for p, s in zip(parts, starts[:-1], strict=True):
+        if p.normals is not None:
+            length = np.linalg.norm(p.normals, axis=1, keepdims=True)
+            normals[s:s + len(p.normals)] = p.normals / np.where(length > 0, length, 1.0)
+            have[s:s + len(p.normals)] = length[:, 0] > 0
+    if not have.all():
+        normals[~have] = vertex_normals(positions, triangles)[~have]
+
+    order, parents = _hierarchy(r, nodes, skin_joints)
+    new_index = {k: i for i, k in enumerate(order)}
+    trs = [_rest_trs(r, k, nodes[k]) for k in order]
+    clips, ignored = _clips(r, new_index, len(nodes))
+    if ignored:
+        warnings.warn(f"{path}: ignored {ignored} animation channel(s) on morph-target weights "
+                      "or on targets other than a node's translation/rotation/scale",
+                      GltfWarning, stacklevel=2)
+    extras = r.doc.get("extras")
+    names = [nodes[k].get("name", "") for k in order]
+    template = Template(
+        positions=positions.astype(np.float32),
+        normals=normals.astype(np.float32),
+        triangles=triangles.astype(np.uint32),
+        joints=np.concatenate([p.joints for p in parts]).astype(np.uint16),
+        weights=np.concatenate([p.weights for p in parts]).astype(np.float32),
+        node_names=[n if isinstance(n, str) else "" for n in names],
+        node_parents=parents,
+        node_translations=np.array([t for t, _, _ in trs], dtype=np.float32).reshape(-1, 3),
+        node_rotations=np.array([q for _, q, _ in trs], dtype=np.float32).reshape(-1, 4),
+        node_scales=np.array([s for _, _, s in trs], dtype=np.float32).reshape(-1, 3),
+        skin_joints=np.array([new_index[j] for j in skin_joints.tolist()], dtype=np.int32),
+        inverse_bind=inverse_bind.astype(np.float32),
+        clips=clips,
+        name=path.name,
+        extras=dict(extras) if isinstance(extras, dict) else {},
+    )
+    template.check()
+    return template
+
+
+class _BinWriter:
+    """Accumulates one GLB BIN chunk with a bufferView and an accessor per array."""
+
+    def __init__(self):
+        self.blob = bytearray()
+        self.views: list[dict] = []
+        self.accessors: list[dict] = []
+
+    def add(self, array: np.ndarray, ctype: int, atype: str, *, target: int | None = None,
+            bounds: bool = False) -> int:
+        """Append array (count, width) or (count,) as one accessor -> its index.
+
+        bounds : write min/max, which the spec requires for POSITION and animation inputs.
+        """
+        arr = np.ascontiguousarray(array, dtype=np.dtype(_DTYPES[ctype]))
+        flat = arr.reshape(arr.shape[0], _WIDTHS[atype])
+        view = {"buffer": 0, "byteOffset": len(self.blob), "byteLength": arr.nbytes}
+        if target is not None:
+            view["target"] = target
+        self.blob += arr.tobytes()
+        # 4-byte alignment keeps every following accessor aligned to its component size.
+        self.blob += b"\0" * (-len(self.blob) % 4)
+        acc = {"bufferView": len(self.views), "componentType": ctype,
+               "count": int(flat.shape[0]), "type": atype}
+        if bounds:
+            acc["min"] = flat.min(axis=0).tolist()
+            acc["max"] = flat.max(axis=0).tolist()
+        self.views.append(view)
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+
+def _document(t: Template) -> tuple[dict, bytes]:
+    """The glTF JSON and BIN chunk for a checked template."""
+    b = _BinWriter()
+    nodes = []
+    for i in range(t.num_nodes):
+        node: dict = {}
+        if t.node_names[i]:
+            node["name"] = t.node_names[i]
+        children = np.nonzero(t.node_parents == i)[0]
+        if children.size:
+            node["children"] = children.tolist()
+        for key, value, default in (("translation", t.node_translations[i], (0, 0, 0)),
+                                    ("rotation", t.node_rotations[i], (0, 0, 0, 1)),
+                                    ("scale", t.node_scales[i], (1, 1, 1))):
+            if not np.array_equal(value, default):
+                node[key] = value.tolist()
+        nodes.append(node)
+    nodes.append({"name": t.name, "mesh": 0, "skin": 0})
+    attributes = {
+        "POSITION": b.add(t.positions, FLOAT, "VEC3", target=ARRAY_BUFFER, bounds=True),
+        "NORMAL": b.add(t.normals, FLOAT, "VEC3", target=ARRAY_BUFFER),
+        "JOINTS_0": b.add(t.joints, UNSIGNED_SHORT, "VEC4", target=ARRAY_BUFFER),
+        "WEIGHTS_0": b.add(t.weights, FLOAT, "VEC4", target=ARRAY_BUFFER),
+    }
+    primitive = {"attributes": attributes, "mode": TRIANGLES,
+                 "indices": b.add(t.triangles.reshape(-1), UNSIGNED_INT, "SCALAR",
+                                  target=ELEMENT_ARRAY_BUFFER)}
+    skin = {"joints": t.skin_joints.tolist(),
+            "inverseBindMatrices": b.add(to_gltf(t.inverse_bind), FLOAT, "MAT4")}
+    animations = []
+    for clip in t.clips:
+        if not clip.channels:
+            warnings.warn(f"{t.name}: clip {clip.name!r} has no channels; glTF cannot hold an "
+                          "empty animation, so it is not written", GltfWarning, stacklevel=3)
+            continue
+        samplers, channels = [], []
+        for ch in clip.channels:
+            width = PATH_WIDTH[ch.path]
+            samplers.append({
+                "input": b.add(ch.times, FLOAT, "SCALAR", bounds=True),
+                "output": b.add(ch.values.reshape(-1, width), FLOAT, f"VEC{width}"),
+                "interpolation": ch.interpolation,
+            })
+            channels.append({"sampler": len(samplers) - 1,
+                             "target": {"node": ch.node, "path": ch.path}})
+        animations.append({"name": clip.name, "samplers": samplers, "channels": channels})
+    doc = {
+        "asset": {"version": "2.0", "generator": f"crowd {__version__}"},
+        "scene": 0,
+        "scenes": [{"nodes": np.nonzero(t.node_parents == -1)[0].tolist() + [t.num_nodes]}],
+        "nodes": nodes,
+        "meshes": [{"name": t.name, "primitives": [primitive]}],
+        "skins": [skin],
+        "accessors": b.accessors,
+        "bufferViews": b.views,
+        "buffers": [{"byteLength": len(b.blob)}],
+    }
+    if animations:
+        doc["animations"] = animations
+    if t.extras:
+        doc["extras"] = t.extras
+    return doc, bytes(b.blob)
+
+
+def _check_savable(t: Template) -> None:
+    t.check()
+    if t.num_vertices == 0 or t.triangles.shape[0] == 0:
+        raise ValueError(f"{t.name}: a glTF mesh needs at least one triangle")
+    arrays = {"positions": t.positions, "normals": t.normals, "weights": t.weights,
+              "node_translations": t.node_translations, "node_rotations": t.node_rotations,
+              "node_scales": t.node_scales, "inverse_bind": t.inverse_bind}
+    for clip in t.clips:
+        for c, ch in enumerate(clip.channels):
+            arrays[f"clip {clip.name!r} channel {c} times"] = ch.times
+            arrays[f"clip {clip.name!r} channel {c} values"] = ch.values
+    for what, arr in arrays.items():
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{t.name}: {what} has NaN or infinite values")
+
+
+def save(template: Template, path: str | os.PathLike) -> None:
+    """Write `template` as a binary glTF (.glb) that `load` reads back unchanged.
+
+    One mesh node carries the skin; the scene's roots are the template's root nodes and that
+    node. POSITION gets its min/max, joints are unsigned short, weights float, indices unsigned
+    int, inverse bind matrices float in glTF column-major order; every clip is one animation
+    with its interpolation (clips without channels are skipped with a GltfWarning, glTF has no
+    empty animation). Template.extras goes to the root `extras`. The file is written to a
+    temporary file in the same folder and moved over `path`, so a reader never sees half a
+    file and a failed save leaves any old file as it was.
+
+    Raises ValueError for a template that fails `Template.check`, has no triangle, holds
+    non-finite numbers or extras that are not JSON, or a path not ending in .glb.
+    """
+    path = Path(path)
+    if path.suffix.lower() != ".glb":
+        raise ValueError(f"{path}: save writes binary glTF; the name must end in .glb")
+    _check_savable(template)
+    doc, blob = _document(template)
+    try:
+        text = json.dumps(doc, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{template.name}: Template.extras is not plain JSON ({exc})") from None
+    text += b" " * (-len(text) % 4)  # the spec pads the JSON chunk with spaces
+    data = b"".join([
+        struct.pack("<4sII", b"glTF", 2, 12 + 8 + len(text) + 8 + len(blob)),
+        struct.pack("<I4s", len(text), b"JSON"), text,
+        struct.pack("<I4s", len(blob), b"BIN\0"), blob,
+    ])
+    _write_atomic(path, data)
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    mode = path.stat().st_mode & 0o777 if path.exists() else 0o644
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, mode)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
