@@ -18,7 +18,6 @@ import heapq
 import json
 import os
 import struct
-import tempfile
 import urllib.parse
 import warnings
 from pathlib import Path
@@ -27,15 +26,19 @@ from typing import NamedTuple
 import numpy as np
 
 from crowd import __version__
+from crowd.animation import rest_pose
 from crowd.errors import GltfError
+from crowd.io_util import atomic_write_bytes
 from crowd.mesh import vertex_normals
+from crowd.skinning import cofactor3, global_matrices, local_matrices
 from crowd.template import INTERPOLATIONS, PATH_WIDTH, PATHS, Channel, Clip, Template
-from crowd.transforms import decompose_trs, from_gltf, to_gltf, trs_matrix
+from crowd.transforms import decompose_trs, from_gltf, to_gltf, transform_points, trs_matrix
 
 MAX_FILE_BYTES = 1 << 30  # bytes; a .glb, .gltf or .bin file larger than this is refused unread
 MAX_ELEMENTS = 1 << 26  # elements of an accessor with no bufferView (zeros plus sparse values)
 WEIGHT_SUM_TOL = 1e-5  # |sum of a vertex's weights - 1| above which it counts as unnormalised
 MATRIX_TOL = 1e-5  # residual of a node matrix re-built from its TRS, relative to its largest entry
+REST_BAKE_TOL = 1e-5  # how far joints' rest-world @ inverse-bind may differ and still be one move
 
 BYTE, UNSIGNED_BYTE, SHORT, UNSIGNED_SHORT, UNSIGNED_INT, FLOAT = 5120, 5121, 5122, 5123, 5125, 5126
 ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
@@ -711,8 +714,32 @@ def load(path: str | os.PathLike, *, strict: bool = False) -> Template:
         name=path.name,
         extras=dict(extras) if isinstance(extras, dict) else {},
     )
+    _bake_rest_transform(template)
     template.check()
     return template
+
+
+def _bake_rest_transform(t: Template) -> None:
+    """Put the mesh where the skeleton's rest pose shows it, when that is one rigid move.
+
+    Files often bind a mesh in one frame and pose the skeleton under a root node that moves it
+    (the Cesium samples: a Z-up mesh under a -90° X root `matrix`). Then every joint's
+    rest-world @ inverse-bind is the same matrix C; applying C to the vertices and C⁻¹ to the
+    inverse binds leaves every skinned pose unchanged, and makes `positions` the +Y-up rest
+    body that analysis expects. A rest pose that differs from the bind pose joint by joint is
+    left alone.
+    """
+    world = global_matrices(local_matrices(rest_pose(t)), t.node_parents)[0]
+    c = world[t.skin_joints] @ t.inverse_bind.astype(np.float64)       # (J, 4, 4)
+    scale = max(float(np.abs(t.positions).max()), 1e-9)
+    if np.abs(c - c[:1]).max() > REST_BAKE_TOL * max(1.0, scale) or np.allclose(c[0], np.eye(4)):
+        return
+    m = c[0]
+    t.positions = transform_points(m, t.positions.astype(np.float64)).astype(np.float32)
+    n = t.normals.astype(np.float64) @ cofactor3(m[:3, :3]).T
+    t.normals = (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+                 ).astype(np.float32)
+    t.inverse_bind = (t.inverse_bind.astype(np.float64) @ np.linalg.inv(m)).astype(np.float32)
 
 
 class _BinWriter:
@@ -856,20 +883,4 @@ def save(template: Template, path: str | os.PathLike) -> None:
         struct.pack("<I4s", len(text), b"JSON"), text,
         struct.pack("<I4s", len(blob), b"BIN\0"), blob,
     ])
-    _write_atomic(path, data)
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    mode = path.stat().st_mode & 0o777 if path.exists() else 0o644
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    atomic_write_bytes(path, data)

@@ -58,7 +58,10 @@ class Clip:
 class Template:
     """A skinned character in its bind pose.
 
-    positions : (V, 3) float32, bind-pose vertex positions in the skin's space (metres).
+    positions : (V, 3) float32, bind-pose vertex positions (metres) in the space of the
+        skeleton's roots. Where the file's rest pose is its bind pose moved rigidly as a whole
+        (a Z-up mesh under a rotated root node), the loader applies that move, so positions
+        are the rest body as it stands, +Y up.
     normals : (V, 3) float32, unit length.
     triangles : (T, 3) uint32, counter-clockwise seen from outside.
     joints : (V, 4) uint16, indices into `skin_joints` (not node indices).

@@ -202,11 +202,12 @@ def test_cesium_man_keeps_the_non_joint_root(models_dir):
     assert roots.tolist() == [0] and 0 not in t.skin_joints
     assert t.node_names == [""] * t.num_nodes  # these 2018 files carry no node names
     assert np.allclose(t.node_rotations[0], [-np.sqrt(0.5), 0, 0, np.sqrt(0.5)], atol=F32)
-    # Positions stay as in the file (the mesh node's transform is ignored): Z-up, 1.5065 m.
-    assert t.positions[:, 2].max() == pytest.approx(1.50655, abs=1e-5)
-    # Skinned in its rest pose, the man stands up along +Y.
-    skinned = transform_points(_rest_skin_matrices(t)[0], t.positions)
-    assert skinned[:, 1].max() - skinned[:, 1].min() == pytest.approx(1.50655, abs=1e-4)
+    # The file binds a Z-up mesh; the rest pose turns it up as a whole, and the loader applies
+    # that move, so the positions are the man standing along +Y, 1.5065 m tall ...
+    assert np.ptp(t.positions[:, 1]) == pytest.approx(1.50655, abs=1e-4)
+    # ... and skinning the rest pose changes nothing.
+    np.testing.assert_allclose(_rest_skin_matrices(t), np.eye(4)[None].repeat(t.num_joints, 0),
+                               atol=1e-5)
 
 
 @pytest.mark.parametrize("name, height", [("makehuman/makehuman_male.glb", 1.7304),
