@@ -80,9 +80,10 @@ class Camera:
 
     @classmethod
     def framing(cls, points: np.ndarray, width: int, height: int, view: str = "front",
-                fov_y_deg: float = 30.0, margin: float = 0.08) -> Camera:
-        """A camera looking along `view` (a key of VIEWS or a (3,) direction) that fits the
-        bounding sphere of `points` (P, 3) with `margin` of the picture to spare."""
+                fov_y_deg: float = 30.0, margin: float = 0.06) -> Camera:
+        """A camera looking along `view` (a key of VIEWS or a (3,) direction) at the centre of
+        the bounding box of `points` (P, 3), as close as it can be with every point inside
+        the picture and `margin` of each half-width to spare."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         centre = 0.5 * (lo + hi)
@@ -91,9 +92,16 @@ class Camera:
         d /= np.linalg.norm(d)
         aspect = width / height
         fov_y = np.radians(fov_y_deg)
-        fov_x = 2 * np.arctan(np.tan(fov_y / 2) * aspect)
-        half = min(fov_y, fov_x) / 2 * (1 - margin)
-        dist = radius / np.sin(half)
+        tan_y = np.tan(fov_y / 2) * (1 - margin)
+        tan_x = np.tan(fov_y / 2) * aspect * (1 - margin)
+        # In the camera's axes (fixed by the view direction alone), a point at lateral offsets
+        # (x, y) and depth z towards the eye is inside when |x| <= (dist - z) tan_x, and the
+        # same for y: the nearest distance that keeps every point inside.
+        rot = look_at(d, np.zeros(3))[:3, :3]
+        local = (pts - centre) @ rot.T
+        need = np.maximum(np.abs(local[:, 0]) / tan_x, np.abs(local[:, 1]) / tan_y) + local[:, 2]
+        dist = max(float(need.max()), radius * 1e-3)
         eye = centre + d * dist
-        return cls(look_at(eye, centre), perspective(fov_y, aspect, max(dist - radius * 1.5,
-                   dist * 0.01), dist + radius * 1.5), width, height)
+        near = max(dist - radius * 1.5, dist * 0.01)
+        return cls(look_at(eye, centre), perspective(fov_y, aspect, near, dist + radius * 1.5),
+                   width, height)
