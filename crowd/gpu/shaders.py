@@ -6,6 +6,10 @@ Shader files live in the repository's top-level `shaders/`; an installed wheel c
 program; an include that reaches a file already being included is a cycle and is refused.
 `#line L S` markers carry a source-string number per file, so a driver message such as
 `3:17(2): error` is rewritten to `common/skin.glsl:17(2): error`.
+
+`program` and `compute` also define every storage binding point (`BINDING_<NAME>`) and serve
+`#include "generated/layout.glsl"` (the std430 structs) from `crowd.gpu.layout`, so the
+Python and GLSL sides of a buffer cannot drift apart.
 """
 
 from __future__ import annotations
@@ -30,8 +34,9 @@ class ShaderError(CrowdError):
 
 
 class _Assembler:
-    def __init__(self, root: Path):
+    def __init__(self, root: Path, generated: dict[str, str]):
         self.root = root
+        self.generated = generated
         self.files: list[str] = []  # source-string number -> relative path
         self.done: set[str] = set()
         self.stack: list[str] = []
@@ -42,6 +47,8 @@ class _Assembler:
         return self.files.index(rel)
 
     def read(self, rel: str) -> list[str]:
+        if rel in self.generated:
+            return self.generated[rel].splitlines()
         path = (self.root / rel).resolve()
         if self.root not in path.parents:
             raise ShaderError(f"{rel}: include leaves the shaders folder {self.root}")
@@ -74,15 +81,17 @@ class _Assembler:
 
 
 def assemble(rel: str, defines: dict[str, object] | None = None,
-             root: Path | None = None) -> tuple[str, list[str]]:
+             root: Path | None = None,
+             generated: dict[str, str] | None = None) -> tuple[str, list[str]]:
     """Build the full source of one stage.
 
     rel : path relative to the shaders folder, e.g. 'mesh.vert'.
     defines : injected as `#define NAME value` right after `#version`, sorted by name.
+    generated : include names served from memory instead of files.
     returns (source text, list of file paths by source-string number).
     """
     root = (root or shaders_dir()).resolve()
-    asm = _Assembler(root)
+    asm = _Assembler(root, generated or {})
     lines = asm.read(rel)
     if not lines or not _VERSION.match(lines[0]):
         raise ShaderError(f"{rel}:1: a shader must start with #version, found "
@@ -129,6 +138,13 @@ def name_locations(message: str, files: list[str]) -> str:
 _CACHE: dict[tuple, moderngl.Program | moderngl.ComputeShader] = {}
 
 
+def _build(path: str, defines: dict[str, object] | None) -> tuple[str, list[str]]:
+    from . import layout
+
+    return assemble(path, {**layout.defines(), **(defines or {})},
+                    generated={"generated/layout.glsl": layout.glsl_header()})
+
+
 def _key(ctx: moderngl.Context, stages: dict[str, str], defines: dict | None) -> tuple:
     return (id(ctx), tuple(sorted(stages.items())), tuple(sorted((defines or {}).items())))
 
@@ -138,8 +154,8 @@ def program(ctx: moderngl.Context, vertex: str, fragment: str,
     """A cached render program from two stage files (paths relative to shaders/)."""
     key = _key(ctx, {"vertex": vertex, "fragment": fragment}, defines)
     if key not in _CACHE:
-        vs, vfiles = assemble(vertex, defines)
-        fs, ffiles = assemble(fragment, defines)
+        vs, vfiles = _build(vertex, defines)
+        fs, ffiles = _build(fragment, defines)
         try:
             _CACHE[key] = ctx.program(vertex_shader=vs, fragment_shader=fs)
         except moderngl.Error as exc:
@@ -155,7 +171,7 @@ def compute(ctx: moderngl.Context, path: str,
     """A cached compute shader from one file (path relative to shaders/)."""
     key = _key(ctx, {"compute": path}, defines)
     if key not in _CACHE:
-        src, files = assemble(path, defines)
+        src, files = _build(path, defines)
         try:
             _CACHE[key] = ctx.compute_shader(src)
         except moderngl.Error as exc:

@@ -1,0 +1,209 @@
+"""The per-frame GPU passes for a crowd of one template: pose (palettes), then skin.
+
+Template data (vertices, baked clips, nodes, inverse binds) is uploaded once; per-person data
+(instances, palettes, skinned output) lives in buffers sized for the crowd. A storage block
+may only see GL_MAX_SHADER_STORAGE_BLOCK_SIZE bytes (128 MiB on llvmpipe), so the people are
+processed in chunks whose per-person ranges fit that limit; each pass binds the chunk's
+ranges, and the shaders index relative to them. On a driver with large blocks this is one
+dispatch per pass.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import moderngl
+import numpy as np
+
+from ..crowdpose import BakedClips, Crowd
+from ..template import Template
+from . import context, layout, shaders
+
+POSE_GROUP = 64   # local_size_x of pose.comp
+SKIN_GROUP = 128  # local_size_x of skin.comp
+MAX_GROUPS = 65535  # GL's guaranteed minimum of GL_MAX_COMPUTE_WORK_GROUP_COUNT per axis
+# GL_SHADER_STORAGE_BUFFER_OFFSET_ALIGNMENT is at most 256 bytes by the GL 4.3 spec (moderngl
+# does not report it), so 256-aligned range offsets are valid on every driver.
+SSBO_OFFSET_ALIGN = 256
+
+
+@dataclass
+class Chunk:
+    """People [start, start + count) processed by one dispatch of each pass."""
+
+    start: int
+    count: int
+
+
+class CrowdGPU:
+    """Buffers and passes for N people of one template.
+
+    After `set_crowd`, each frame is `pose(time)` then `skin()`; `positions()` and
+    `normals()` read the skinned output back as (N, V, 3) float32 (tests, screenshots).
+    """
+
+    def __init__(self, template: Template, baked: BakedClips,
+                 ctx: moderngl.Context | None = None, max_block_bytes: int | None = None):
+        self.ctx = ctx or context.headless()
+        self.template = template
+        self.baked = baked
+        self.num_vertices = template.num_vertices
+        self.num_joints = template.num_joints
+        self.num_nodes = template.num_nodes
+        self.max_block = max_block_bytes or context.max_storage_block_bytes(self.ctx)
+        self.align = SSBO_OFFSET_ALIGN
+        # Output entries per person, padded so every person's range starts aligned.
+        per = self.align // math.gcd(self.align, 16)
+        self.stride = -(-self.num_vertices // per) * per
+        defines = {"MAX_NODES": self.num_nodes}
+        self.pose_prog = shaders.compute(self.ctx, "pose.comp", defines)
+        self.skin_prog = shaders.compute(self.ctx, "skin.comp")
+        self._upload_template()
+        self.count = 0
+        self._people: list[moderngl.Buffer] = []
+
+    # -- set-up -------------------------------------------------------------------------------
+
+    def _upload_template(self) -> None:
+        t = self.template
+        v = layout.VERTEX.zeros(t.num_vertices)
+        v["position"][:, :3] = t.positions
+        v["position"][:, 3] = 1.0
+        v["normal"][:, :3] = t.normals
+        v["joints"] = t.joints
+        v["weights"] = t.weights
+        b = self.baked
+        frames = layout.NODE_TRS.zeros(b.translations.shape[0] * self.num_nodes)
+        frames["translation"][:, :3] = b.translations.reshape(-1, 3)
+        frames["rotation"] = b.rotations.reshape(-1, 4)
+        frames["scale"][:, :3] = b.scales.reshape(-1, 3)
+        clips = layout.CLIP_INFO.zeros(len(b.names))
+        clips["frames"][:, 0] = b.first * self.num_nodes
+        clips["frames"][:, 1] = b.count
+        clips["frames"][:, 2] = b.root + 1
+        clips["timing"][:, 0] = b.rate
+        clips["timing"][:, 1] = b.duration
+        clips["stride"][:, :3] = b.stride
+        nodes = np.zeros((max(self.num_nodes, self.num_joints), 4), np.int32)
+        nodes[:self.num_nodes, 0] = t.node_parents
+        nodes[:self.num_joints, 1] = t.skin_joints
+        ibm = np.ascontiguousarray(np.swapaxes(t.inverse_bind, -1, -2))  # GLSL column-major
+        for name, data in (("VERTICES", v), ("CLIP_FRAMES", frames), ("CLIPS", clips),
+                           ("NODES", nodes), ("INVERSE_BIND", ibm)):
+            if data.nbytes > self.max_block:
+                raise ValueError(f"{t.name}: {name.lower()} need {data.nbytes} bytes, more than "
+                                 f"one storage block may hold here ({self.max_block})")
+        self._static = {name: self.ctx.buffer(data.tobytes()) for name, data in
+                        (("VERTICES", v), ("CLIP_FRAMES", frames), ("CLIPS", clips),
+                         ("NODES", nodes), ("INVERSE_BIND", ibm))}
+
+    def _per_person_bytes(self) -> dict[str, int]:
+        return {"INSTANCES": layout.INSTANCE.dtype.itemsize,
+                "PALETTE": 64 * self.num_joints,
+                "OUT_POSITIONS": 16 * self.stride,
+                "OUT_NORMALS": 16 * self.stride}
+
+    def chunks(self) -> list[Chunk]:
+        """Split the people so every per-person range of a chunk fits a storage block and
+        starts at an aligned offset."""
+        per = self._per_person_bytes()
+        size = min(self.max_block // b for b in per.values())
+        size = min(size, MAX_GROUPS)
+        # Chunk starts must be aligned in every per-person buffer.
+        step = 1
+        for b in per.values():
+            need = self.align // math.gcd(self.align, b)
+            step = step * need // math.gcd(step, need)
+        size = max(step, size // step * step)
+        return [Chunk(s, min(size, self.count - s)) for s in range(0, self.count, size)]
+
+    def set_crowd(self, crowd: Crowd, colors: np.ndarray | None = None) -> None:
+        """Upload N people (replacing any before) and size the per-person buffers."""
+        n = len(crowd)
+        inst = layout.INSTANCE.zeros(n)
+        inst["placement"][:, :3] = crowd.position
+        inst["placement"][:, 3] = crowd.heading
+        inst["timing"][:, 0] = crowd.phase
+        inst["timing"][:, 1] = crowd.speed
+        inst["timing"][:, 2] = crowd.clip
+        inst["color"][:, :3] = colors if colors is not None else 0.6
+        inst["color"][:, 3] = 1.0
+        for buf in self._people:
+            buf.release()
+        per = self._per_person_bytes()
+        self.count = n
+        self.instances = self.ctx.buffer(inst.tobytes())
+        # Cleared on creation: uninitialised GPU memory must never be read back.
+        self.palette = self.ctx.buffer(reserve=max(per["PALETTE"] * n, 16))
+        self.out_positions = self.ctx.buffer(reserve=max(per["OUT_POSITIONS"] * n, 16))
+        self.out_normals = self.ctx.buffer(reserve=max(per["OUT_NORMALS"] * n, 16))
+        for buf in (self.palette, self.out_positions, self.out_normals):
+            buf.clear()
+        self._people = [self.instances, self.palette, self.out_positions, self.out_normals]
+
+    # -- passes -------------------------------------------------------------------------------
+
+    def _bind_static(self, *names: str) -> None:
+        for name in names:
+            self._static[name].bind_to_storage_buffer(layout.BINDINGS[name])
+
+    def _bind_chunk(self, chunk: Chunk, *names: str) -> None:
+        per = self._per_person_bytes()
+        bufs = {"INSTANCES": self.instances, "PALETTE": self.palette,
+                "OUT_POSITIONS": self.out_positions, "OUT_NORMALS": self.out_normals}
+        for name in names:
+            bufs[name].bind_to_storage_buffer(layout.BINDINGS[name], offset=chunk.start *
+                                              per[name], size=chunk.count * per[name])
+
+    def pose(self, time: float) -> None:
+        """Pose pass: every person's palette at world time `time` (s)."""
+        self._bind_static("CLIP_FRAMES", "CLIPS", "NODES", "INVERSE_BIND")
+        prog = self.pose_prog
+        prog["u_time"].value = float(time)
+        prog["u_joints"].value = self.num_joints
+        for chunk in self.chunks():
+            self._bind_chunk(chunk, "INSTANCES", "PALETTE")
+            prog["u_count"].value = chunk.count
+            prog.run(group_x=-(-chunk.count // POSE_GROUP))
+        self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT)
+
+    def skin(self) -> None:
+        """Skin pass: every person's vertices and normals into the output buffers."""
+        self._bind_static("VERTICES")
+        prog = self.skin_prog
+        prog["u_vertices"].value = self.num_vertices
+        prog["u_stride"].value = self.stride
+        prog["u_joints"].value = self.num_joints
+        groups_x = -(-self.num_vertices // SKIN_GROUP)
+        for chunk in self.chunks():
+            self._bind_chunk(chunk, "PALETTE", "OUT_POSITIONS", "OUT_NORMALS")
+            prog["u_count"].value = chunk.count
+            prog.run(group_x=groups_x, group_y=chunk.count)
+        self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT
+                                | moderngl.VERTEX_ATTRIB_ARRAY_BARRIER_BIT)
+
+    # -- read-back ----------------------------------------------------------------------------
+
+    def _read(self, buf: moderngl.Buffer) -> np.ndarray:
+        a = np.frombuffer(buf.read(), np.float32).reshape(self.count, self.stride, 4)
+        return a[:, :self.num_vertices, :3].copy()
+
+    def positions(self) -> np.ndarray:
+        """(N, V, 3) float32 skinned positions of the last skin pass."""
+        return self._read(self.out_positions)
+
+    def normals(self) -> np.ndarray:
+        """(N, V, 3) float32 skinned unit normals of the last skin pass."""
+        return self._read(self.out_normals)
+
+    def palettes(self) -> np.ndarray:
+        """(N, J, 4, 4) float32 palettes of the last pose pass (column-vector matrices)."""
+        a = np.frombuffer(self.palette.read(), np.float32).reshape(self.count, self.num_joints,
+                                                                   4, 4)
+        return np.swapaxes(a, -1, -2).copy()
+
+    def release(self) -> None:
+        for buf in [*self._people, *self._static.values()]:
+            buf.release()
+        self._people = []

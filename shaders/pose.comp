@@ -1,0 +1,64 @@
+#version 430
+// Pose pass: one invocation per person. Samples its clip at its own time from the baked
+// frames, runs forward kinematics down the node list (parents come first) and writes the
+// skinning palette: placement * world[joint] * inverse_bind. Twin: crowd/crowdpose.py.
+// Per-person buffers are bound as the range of this dispatch's people (storage blocks are
+// limited in size), so person indices here are relative to it.
+
+#ifndef MAX_NODES
+#error "MAX_NODES (the template's node count) must be defined"
+#endif
+
+layout(local_size_x = 64) in;
+
+#include "generated/layout.glsl"
+#include "common/quat.glsl"
+
+layout(std430, binding = BINDING_INSTANCES) readonly buffer Instances { Instance instances[]; };
+layout(std430, binding = BINDING_CLIP_FRAMES) readonly buffer Frames { NodeTRS frames[]; };
+layout(std430, binding = BINDING_CLIPS) readonly buffer Clips { ClipInfo clips[]; };
+// x: parent node (-1 for a root); y: node of skin joint i (for i < joint count).
+layout(std430, binding = BINDING_NODES) readonly buffer Nodes { ivec4 nodes[]; };
+layout(std430, binding = BINDING_INVERSE_BIND) readonly buffer InverseBind { mat4 inverse_bind[]; };
+layout(std430, binding = BINDING_PALETTE) writeonly buffer Palette { mat4 palette[]; };
+
+uniform uint u_count;       // people in this dispatch
+uniform uint u_joints;      // skin joints J
+uniform float u_time;       // world time (s)
+
+void main() {
+    uint i = gl_GlobalInvocationID.x;
+    if (i >= u_count) return;
+    Instance inst = instances[i];
+    uint c = uint(inst.timing.z);
+    ClipInfo clip = clips[c];
+    float t = inst.timing.x + inst.timing.y * u_time;
+    float dur = clip.timing.y;
+    float loops = floor(t / dur);
+    float tau = t - loops * dur;
+    float u = tau * clip.timing.x;
+    float f0 = min(floor(u), float(clip.frames.y - 2u));
+    float a = u - f0;
+    uint base0 = clip.frames.x + uint(f0) * uint(MAX_NODES);
+    uint base1 = base0 + uint(MAX_NODES);
+    int root = int(clip.frames.z) - 1;
+
+    float h = inst.placement.w;
+    mat4 place = mat4(vec4(cos(h), 0.0, -sin(h), 0.0), vec4(0.0, 1.0, 0.0, 0.0),
+                      vec4(sin(h), 0.0, cos(h), 0.0), vec4(inst.placement.xyz, 1.0));
+
+    mat4 world[MAX_NODES];
+    for (int m = 0; m < MAX_NODES; ++m) {
+        NodeTRS k0 = frames[base0 + uint(m)];
+        NodeTRS k1 = frames[base1 + uint(m)];
+        vec3 tr = mix(k0.translation.xyz, k1.translation.xyz, a);
+        if (m == root) tr += loops * clip.stride.xyz;
+        mat4 local = trs_to_mat4(tr, quat_nlerp(k0.rotation, k1.rotation, a),
+                                 mix(k0.scale.xyz, k1.scale.xyz, a));
+        int p = nodes[m].x;
+        world[m] = p >= 0 ? world[p] * local : place * local;
+    }
+    for (uint j = 0u; j < u_joints; ++j) {
+        palette[i * u_joints + j] = world[nodes[j].y] * inverse_bind[j];
+    }
+}

@@ -1,0 +1,34 @@
+#version 430
+// Skin pass: one invocation per (vertex, person): x runs over the template's vertices, y over
+// the people of this dispatch. Storage blocks are limited in size, so every per-person buffer
+// is bound as the range of this dispatch's people, and indices here are relative to it.
+
+layout(local_size_x = 128) in;
+
+#include "generated/layout.glsl"
+#include "common/skin.glsl"
+
+layout(std430, binding = BINDING_VERTICES) readonly buffer Vertices { Vertex vertices[]; };
+layout(std430, binding = BINDING_PALETTE) readonly buffer Palette { mat4 palette[]; };
+layout(std430, binding = BINDING_OUT_POSITIONS) writeonly buffer OutP { vec4 out_positions[]; };
+layout(std430, binding = BINDING_OUT_NORMALS) writeonly buffer OutN { vec4 out_normals[]; };
+
+uniform uint u_vertices;    // V
+uniform uint u_stride;      // output entries per person (V rounded up for range alignment)
+uniform uint u_joints;      // J
+uniform uint u_count;       // people in this dispatch
+
+void main() {
+    uint v = gl_GlobalInvocationID.x;
+    if (v >= u_vertices || gl_GlobalInvocationID.y >= u_count) return;
+    uint person = gl_GlobalInvocationID.y;
+    Vertex vx = vertices[v];
+    uint base = person * u_joints;
+    vec3 p, n;
+    skin_vertex(palette[base + vx.joints.x], palette[base + vx.joints.y],
+                palette[base + vx.joints.z], palette[base + vx.joints.w], vx.weights,
+                vx.position.xyz, vx.normal.xyz, p, n);
+    uint o = person * u_stride + v;
+    out_positions[o] = vec4(p, 1.0);
+    out_normals[o] = vec4(n, 0.0);
+}

@@ -1,0 +1,95 @@
+"""The GPU pose and skin passes against their numpy twins (crowd.crowdpose + crowd.skinning).
+
+Tolerances are physical: positions within 0.1 mm, normals within 1 degree.
+"""
+
+import warnings
+
+import numpy as np
+import pytest
+
+from conftest import MODELS, MODELS_MISSING
+from crowd import gltf_io
+from crowd.crowdpose import Crowd, bake_clips, bake_error, crowd_palette, sample_baked
+from crowd.gpu.crowd_gpu import CrowdGPU
+from crowd.gpu import layout
+from crowd.skinning import linear_blend_skin
+from helpers import cylinder_chain
+
+POS_TOL = 1e-4  # m
+NORMAL_TOL_DEG = 1.0
+
+
+def random_crowd(n, clips, rng, spread=5.0):
+    return Crowd(clip=rng.integers(0, clips, n), phase=rng.uniform(0, 3, n),
+                 speed=rng.uniform(0.5, 1.5, n),
+                 position=np.stack([rng.uniform(-spread, spread, n), np.zeros(n),
+                                    rng.uniform(-spread, spread, n)], -1),
+                 heading=rng.uniform(-np.pi, np.pi, n))
+
+
+def compare(tpl, baked, crowd, time, gpu):
+    gpu.set_crowd(crowd)
+    gpu.pose(time)
+    gpu.skin()
+    pal = crowd_palette(tpl, baked, crowd, time)
+    np.testing.assert_allclose(gpu.palettes(), pal, atol=2e-5)
+    ref_p, ref_n = linear_blend_skin(tpl.positions, tpl.normals, tpl.joints, tpl.weights, pal)
+    err = np.linalg.norm(gpu.positions() - ref_p, axis=-1).max()
+    assert err < POS_TOL, f"positions off by {err * 1000:.4f} mm"
+    cos = np.clip(np.sum(gpu.normals() * ref_n, axis=-1), -1, 1)
+    assert np.degrees(np.arccos(cos)).max() < NORMAL_TOL_DEG
+
+
+def test_structs_match_std430_sizes():
+    assert layout.VERTEX.dtype.itemsize == 64
+    assert layout.INSTANCE.dtype.itemsize == 64
+    assert layout.NODE_TRS.dtype.itemsize == 48
+    assert layout.CLIP_INFO.dtype.itemsize == 48
+    assert "struct Instance {" in layout.glsl_header()
+
+
+def test_chain_crowd_matches_numpy():
+    tpl = cylinder_chain(lengths=(0.3, 0.4, 0.5))
+    baked = bake_clips(tpl)
+    rng = np.random.default_rng(1)
+    compare(tpl, baked, random_crowd(37, 1, rng), 0.83, CrowdGPU(tpl, baked))
+
+
+def test_chunking_through_small_storage_blocks():
+    """With a 64 KiB block limit the 200 people take several chunks; results are unchanged."""
+    tpl = cylinder_chain(lengths=(0.3, 0.4))
+    baked = bake_clips(tpl)
+    gpu = CrowdGPU(tpl, baked, max_block_bytes=64 * 1024)
+    crowd = random_crowd(200, 1, np.random.default_rng(2))
+    gpu.set_crowd(crowd)
+    assert len(gpu.chunks()) > 3
+    compare(tpl, baked, crowd, 1.7, gpu)
+
+
+def test_root_motion_accumulates_per_loop():
+    """A clip whose root translation gains a stride per loop keeps travelling."""
+    tpl = cylinder_chain(lengths=(0.5,))
+    from crowd.template import Channel
+
+    times = np.array([0.0, 1.0], np.float32)
+    tpl.clips[0].channels.append(Channel(0, "translation", "LINEAR", times,
+                                         np.array([[0, 0, 0], [0, 0, 2.0]], np.float32)))
+    baked = bake_clips(tpl)
+    np.testing.assert_allclose(baked.stride[0], [0, 0, 2.0])
+    crowd = Crowd(clip=np.zeros(3, int), phase=np.array([0.5, 2.5, 4.5]), speed=np.ones(3),
+                  position=np.zeros((3, 3)), heading=np.zeros(3))
+    tr, _, _ = sample_baked(baked, crowd, 0.0)
+    # The clip lasts 2 s (the bend), the root covers 2 m per 1 s then holds: 2 m per loop.
+    np.testing.assert_allclose(tr[:, 0, 2], [1.0, 3.0, 5.0], atol=1e-5)
+
+
+@pytest.mark.skipif(not MODELS.is_dir(), reason=MODELS_MISSING)
+def test_makehuman_crowd_64_random_people():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tpl = gltf_io.load(MODELS / "makehuman/makehuman_female.glb")
+    baked = bake_clips(tpl)
+    # Baking at 60 fps costs well under a millimetre against exact glTF sampling.
+    assert bake_error(tpl, baked, samples=40) < 1e-3
+    compare(tpl, baked, random_crowd(64, 1, np.random.default_rng(3)), 12.34, CrowdGPU(tpl, baked))
