@@ -93,3 +93,70 @@ def test_makehuman_crowd_64_random_people():
     # Baking at 60 fps costs well under a millimetre against exact glTF sampling.
     assert bake_error(tpl, baked, samples=40) < 1e-3
     compare(tpl, baked, random_crowd(64, 1, np.random.default_rng(3)), 12.34, CrowdGPU(tpl, baked))
+
+
+def test_culling_never_drops_a_visible_person():
+    """Against a CPU test on the skinned vertices themselves: anyone with a vertex inside the
+    frustum is kept; the GPU's verdicts equal the numpy twin's; and culling does cull."""
+    from crowd import culling
+    from crowd.camera import Camera, look_at, perspective
+
+    tpl = cylinder_chain(lengths=(0.4, 0.4, 0.4))
+    baked = bake_clips(tpl)
+    crowd = random_crowd(300, 1, np.random.default_rng(4), spread=12.0)
+    gpu = CrowdGPU(tpl, baked)
+    gpu.set_crowd(crowd)
+    cam = Camera(look_at(np.array([1.0, 2.0, 9.0]), np.array([0.3, 0.5, 0.0])),
+                 perspective(np.radians(35), 1.5, 0.5, 30.0), 300, 200)
+    gpu.pose(0.6)
+    gpu.skin()
+    gpu.cull(cam)
+    kept = gpu.visible()
+    planes = culling.frustum_planes(cam.view_proj)
+    p = gpu.positions()
+    inside = np.all(p @ planes[:, :3].T + planes[:, 3] >= 0, axis=-1).any(axis=1)
+    assert inside.any() and not inside.all()
+    assert np.all(kept[inside]), "a person in view was culled"
+    assert (~kept).sum() > 50, "nothing was culled"
+    pal = crowd_palette(tpl, baked, crowd, 0.6)
+    twin = culling.visible(pal, gpu.root_joint, gpu.root_bind, gpu.radius, planes)
+    np.testing.assert_array_equal(kept, twin)
+
+
+def test_reach_radius_holds_every_pose():
+    from crowd import culling
+
+    tpl = cylinder_chain(lengths=(0.4, 0.4, 0.4))
+    baked = bake_clips(tpl)
+    r = culling.reach_radius(tpl)
+    crowd = random_crowd(50, 1, np.random.default_rng(5), spread=0.0)
+    pal = crowd_palette(tpl, baked, crowd, 0.0)
+    p, _ = linear_blend_skin(tpl.positions, tpl.normals, tpl.joints, tpl.weights, pal)
+    centre = pal[:, 0, :3, 3]  # the root joint sits at the origin in the bind pose
+    assert np.linalg.norm(p - centre[:, None], axis=-1).max() <= r
+
+
+def test_crowd_frame_draws_each_person_where_numpy_puts_it():
+    """A small crowd drawn by the indirect multi-draw: the picture's silhouette is the union
+    of the people's projected vertices (bounding box within 2 px), in their own colours."""
+    from crowd.camera import Camera
+    from crowd.gpu.offscreen import BACKGROUND
+
+    tpl = cylinder_chain(lengths=(0.4, 0.4, 0.4))
+    baked = bake_clips(tpl)
+    crowd = random_crowd(6, 1, np.random.default_rng(6), spread=1.5)
+    colors = np.eye(3)[np.arange(6) % 3] * 0.8 + 0.1
+    gpu = CrowdGPU(tpl, baked)
+    gpu.set_crowd(crowd, colors)
+    gpu.pose(0.4)
+    gpu.skin()
+    cam = Camera.framing(gpu.positions().reshape(-1, 3), 320, 240, view="three_quarter")
+    img = gpu.frame(0.4, cam)
+    bg = np.round(np.asarray(BACKGROUND) * 255)
+    drawn = np.abs(img.astype(float) - bg).max(axis=-1) > 3
+    ys, xs = np.nonzero(drawn)
+    px = cam.project(gpu.positions().reshape(-1, 3))
+    np.testing.assert_allclose([xs.min(), ys.min()], px[:, :2].min(axis=0), atol=2.0)
+    np.testing.assert_allclose([xs.max() + 1, ys.max() + 1], px[:, :2].max(axis=0), atol=2.0)
+    dominant = np.argmax(img[drawn].astype(int), axis=1)
+    assert all((dominant == c).sum() > 30 for c in range(3))

@@ -10,22 +10,31 @@ dispatch per pass.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import moderngl
 import numpy as np
 
+from .. import culling
+from ..camera import Camera
 from ..crowdpose import BakedClips, Crowd
 from ..template import Template
 from . import context, layout, shaders
+from .offscreen import BACKGROUND, SAMPLES
 
-POSE_GROUP = 64   # local_size_x of pose.comp
+POSE_GROUP = 64   # local_size_x of pose.comp and cull.comp
 SKIN_GROUP = 128  # local_size_x of skin.comp
 MAX_GROUPS = 65535  # GL's guaranteed minimum of GL_MAX_COMPUTE_WORK_GROUP_COUNT per axis
 # GL_SHADER_STORAGE_BUFFER_OFFSET_ALIGNMENT is at most 256 bytes by the GL 4.3 spec (moderngl
 # does not report it), so 256-aligned range offsets are valid on every driver.
 SSBO_OFFSET_ALIGN = 256
+
+
+# glDrawElementsIndirect's command: count, instanceCount, firstIndex, baseVertex, baseInstance.
+DRAW_COMMAND = np.dtype([("count", "<u4"), ("instance_count", "<u4"), ("first_index", "<u4"),
+                         ("base_vertex", "<i4"), ("base_instance", "<u4")])
 
 
 @dataclass
@@ -59,6 +68,12 @@ class CrowdGPU:
         defines = {"MAX_NODES": self.num_nodes}
         self.pose_prog = shaders.compute(self.ctx, "pose.comp", defines)
         self.skin_prog = shaders.compute(self.ctx, "skin.comp")
+        self.cull_prog = shaders.compute(self.ctx, "cull.comp")
+        self.draw_prog = shaders.program(self.ctx, "crowd.vert", "mesh.frag")
+        self.root_joint = culling.root_joint(template)
+        self.root_bind = culling.bind_joint_positions(template)[self.root_joint]
+        self.radius = culling.reach_radius(template)
+        self.indices = self.ctx.buffer(template.triangles.astype(np.uint32).tobytes())
         self._upload_template()
         self.count = 0
         self._people: list[moderngl.Buffer] = []
@@ -102,7 +117,8 @@ class CrowdGPU:
         return {"INSTANCES": layout.INSTANCE.dtype.itemsize,
                 "PALETTE": 64 * self.num_joints,
                 "OUT_POSITIONS": 16 * self.stride,
-                "OUT_NORMALS": 16 * self.stride}
+                "OUT_NORMALS": 16 * self.stride,
+                "COMMANDS": DRAW_COMMAND.itemsize}
 
     def chunks(self) -> list[Chunk]:
         """Split the people so every per-person range of a chunk fits a storage block and
@@ -138,9 +154,17 @@ class CrowdGPU:
         self.palette = self.ctx.buffer(reserve=max(per["PALETTE"] * n, 16))
         self.out_positions = self.ctx.buffer(reserve=max(per["OUT_POSITIONS"] * n, 16))
         self.out_normals = self.ctx.buffer(reserve=max(per["OUT_NORMALS"] * n, 16))
-        for buf in (self.palette, self.out_positions, self.out_normals):
+        self.commands = self.ctx.buffer(reserve=max(per["COMMANDS"] * n, 16))
+        for buf in (self.palette, self.out_positions, self.out_normals, self.commands):
             buf.clear()
-        self._people = [self.instances, self.palette, self.out_positions, self.out_normals]
+        self._people = [self.instances, self.palette, self.out_positions, self.out_normals,
+                        self.commands]
+        color = (self.instances, "32x 4f 16x/i", "a_color")
+        self.vao = self.ctx.vertex_array(
+            self.draw_prog, [(self.out_positions, "4f", "a_position"),
+                             (self.out_normals, "4f", "a_normal"), color],
+            index_buffer=self.indices, index_element_size=4)
+        self._people.append(self.vao)
 
     # -- passes -------------------------------------------------------------------------------
 
@@ -151,7 +175,8 @@ class CrowdGPU:
     def _bind_chunk(self, chunk: Chunk, *names: str) -> None:
         per = self._per_person_bytes()
         bufs = {"INSTANCES": self.instances, "PALETTE": self.palette,
-                "OUT_POSITIONS": self.out_positions, "OUT_NORMALS": self.out_normals}
+                "OUT_POSITIONS": self.out_positions, "OUT_NORMALS": self.out_normals,
+                "COMMANDS": self.commands}
         for name in names:
             bufs[name].bind_to_storage_buffer(layout.BINDINGS[name], offset=chunk.start *
                                               per[name], size=chunk.count * per[name])
@@ -183,6 +208,55 @@ class CrowdGPU:
         self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT
                                 | moderngl.VERTEX_ATTRIB_ARRAY_BARRIER_BIT)
 
+    def cull(self, camera: Camera) -> None:
+        """Cull pass: one indirect draw command per person, with no instance when its
+        bounding sphere is outside the camera's frustum."""
+        prog = self.cull_prog
+        planes = culling.frustum_planes(camera.view_proj).astype(np.float32)
+        prog["u_planes"].write(planes.tobytes())
+        prog["u_joints"].value = self.num_joints
+        prog["u_root_joint"].value = self.root_joint
+        prog["u_root_bind"].value = tuple(float(x) for x in self.root_bind)
+        prog["u_radius"].value = self.radius
+        prog["u_index_count"].value = int(self.template.triangles.size)
+        prog["u_stride"].value = self.stride
+        for chunk in self.chunks():
+            self._bind_chunk(chunk, "PALETTE", "COMMANDS")
+            prog["u_count"].value = chunk.count
+            prog["u_first"].value = chunk.start
+            prog.run(group_x=-(-chunk.count // POSE_GROUP))
+        self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT
+                                | moderngl.COMMAND_BARRIER_BIT)
+
+    def draw(self, camera: Camera) -> None:
+        """Draw every person's command into the bound framebuffer (one indirect multi-draw;
+        culled people have no instance and cost nothing)."""
+        self.draw_prog["u_view_proj"].write(camera.view_proj.T.astype(np.float32).tobytes())
+        self.draw_prog["u_eye"].value = tuple(float(x) for x in camera.eye)
+        self.vao.render_indirect(self.commands, moderngl.TRIANGLES, count=self.count)
+
+    def visible(self) -> np.ndarray:
+        """(N,) bool: which people the last cull pass kept."""
+        cmd = np.frombuffer(self.commands.read(), DRAW_COMMAND)[:self.count]
+        return cmd["instance_count"] > 0
+
+    def frame(self, time: float, camera: Camera) -> np.ndarray:
+        """One whole frame offscreen: pose, skin, cull, draw -> (H, W, 3) uint8 picture."""
+        self.pose(time)
+        self.skin()
+        self.cull(camera)
+        fbo, resolve = _frame_targets(self.ctx, camera.width, camera.height)
+        fbo.use()
+        self.ctx.enable(moderngl.DEPTH_TEST)
+        self.ctx.disable(moderngl.CULL_FACE)
+        fbo.clear(*BACKGROUND, 1.0, depth=1.0)
+        self.draw(camera)
+        self.ctx.copy_framebuffer(resolve, fbo)
+        h, w = camera.height, camera.width
+        rgb = np.frombuffer(resolve.read(components=3, alignment=1), np.uint8).reshape(h, w, 3)
+        context.check_gl_error(self.ctx, "crowd frame")
+        return np.ascontiguousarray(rgb[::-1])
+
     # -- read-back ----------------------------------------------------------------------------
 
     def _read(self, buf: moderngl.Buffer) -> np.ndarray:
@@ -204,6 +278,15 @@ class CrowdGPU:
         return np.swapaxes(a, -1, -2).copy()
 
     def release(self) -> None:
+        self.indices.release()
         for buf in [*self._people, *self._static.values()]:
             buf.release()
         self._people = []
+
+
+@functools.lru_cache(maxsize=4)
+def _frame_targets(ctx: moderngl.Context, w: int, h: int):
+    # Kept alive, as in offscreen.py: releasing a bound framebuffer trips the next one.
+    ms = ctx.framebuffer([ctx.renderbuffer((w, h), 4, samples=SAMPLES)],
+                         ctx.depth_renderbuffer((w, h), samples=SAMPLES))
+    return ms, ctx.framebuffer([ctx.renderbuffer((w, h), 4)])

@@ -83,6 +83,7 @@ BINDINGS = {
     "PALETTE": 6,
     "OUT_POSITIONS": 7,
     "OUT_NORMALS": 8,
+    "COMMANDS": 9,
 }
 
 
