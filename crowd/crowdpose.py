@@ -8,7 +8,8 @@ glTF sampling.
 
 Each person plays clip c from time `phase + speed * t`. A clip whose root translation gains a
 `stride` per loop (a walk with root motion) keeps walking: every completed loop adds one
-stride, so a looping walker travels instead of jumping back.
+stride, so a looping walker travels instead of jumping back. A person with a lane length L
+walks a loop: the root's forward (+Z) translation is wrapped into [0, L).
 """
 
 from __future__ import annotations
@@ -104,6 +105,7 @@ class Crowd:
     clip : (N,) int, index into BakedClips; phase : (N,) s; speed : (N,) playback rate;
     position : (N, 3) m, where the root's parent space is put in the world;
     heading : (N,) rad about +Y (0: facing +Z).
+    lane_length : (N,) m; > 0 wraps the root's forward travel into [0, lane_length).
     """
 
     clip: np.ndarray
@@ -111,6 +113,13 @@ class Crowd:
     speed: np.ndarray
     position: np.ndarray
     heading: np.ndarray
+    lane_length: np.ndarray | None = None
+
+    def lanes(self) -> np.ndarray:
+        """(N,) float32 lane lengths (zeros when none were given)."""
+        if self.lane_length is None:
+            return np.zeros(len(self), np.float32)
+        return np.asarray(self.lane_length, np.float32)
 
     def __len__(self) -> int:
         return int(self.clip.shape[0])
@@ -142,6 +151,10 @@ def sample_baked(baked: BakedClips, crowd: Crowd, time: float
     root = baked.root[c]
     moving = np.nonzero(root >= 0)[0]
     tr[moving, root[moving]] += (loops[moving, None] * baked.stride[c[moving]]).astype(f32)
+    lane = crowd.lanes()
+    wrap = moving[lane[moving] > 0]
+    z = tr[wrap, root[wrap], 2]
+    tr[wrap, root[wrap], 2] = z - lane[wrap] * np.floor(z / lane[wrap])
     return tr, q, sc
 
 

@@ -52,7 +52,11 @@ void main() {
         NodeTRS k0 = frames[base0 + uint(m)];
         NodeTRS k1 = frames[base1 + uint(m)];
         vec3 tr = mix(k0.translation.xyz, k1.translation.xyz, a);
-        if (m == root) tr += loops * clip.stride.xyz;
+        if (m == root) {
+            tr += loops * clip.stride.xyz;
+            float lane = inst.extra.x;
+            if (lane > 0.0) tr.z -= lane * floor(tr.z / lane);
+        }
         mat4 local = trs_to_mat4(tr, quat_nlerp(k0.rotation, k1.rotation, a),
                                  mix(k0.scale.xyz, k1.scale.xyz, a));
         int p = nodes[m].x;

@@ -160,3 +160,23 @@ def test_crowd_frame_draws_each_person_where_numpy_puts_it():
     np.testing.assert_allclose([xs.max() + 1, ys.max() + 1], px[:, :2].max(axis=0), atol=2.0)
     dominant = np.argmax(img[drawn].astype(int), axis=1)
     assert all((dominant == c).sum() > 30 for c in range(3))
+
+
+def test_lane_walkers_wrap_on_gpu_as_in_numpy():
+    tpl = cylinder_chain(lengths=(0.5,))
+    from crowd.template import Channel
+
+    times = np.array([0.0, 2.0], np.float32)
+    tpl.clips[0].channels.append(Channel(0, "translation", "LINEAR", times,
+                                         np.array([[0, 0, 0], [0, 0, 3.0]], np.float32)))
+    baked = bake_clips(tpl)
+    n = 40
+    rng = np.random.default_rng(8)
+    crowd = random_crowd(n, 1, rng)
+    crowd.phase = rng.uniform(0, 30, n)
+    crowd.lane_length = np.where(rng.random(n) < 0.5, 7.0, 0.0)
+    tr, _, _ = sample_baked(baked, crowd, 5.0)
+    wrapped = crowd.lane_length > 0
+    assert np.all((tr[wrapped, 0, 2] >= 0) & (tr[wrapped, 0, 2] < 7.0))
+    assert tr[~wrapped, 0, 2].max() > 7.0
+    compare(tpl, baked, crowd, 5.0, CrowdGPU(tpl, baked))

@@ -143,6 +143,7 @@ class CrowdGPU:
         inst["timing"][:, 0] = crowd.phase
         inst["timing"][:, 1] = crowd.speed
         inst["timing"][:, 2] = crowd.clip
+        inst["extra"][:, 0] = crowd.lanes()
         inst["color"][:, :3] = colors if colors is not None else 0.6
         inst["color"][:, 3] = 1.0
         for buf in self._people:

@@ -53,7 +53,7 @@ INSTANCE = Struct("Instance", [
     ("placement", "vec4", "xyz: floor position of the root (m), w: heading about +Y (rad)"),
     ("timing", "vec4", "x: phase (s), y: playback speed (1 = clip rate), z: clip index, w: 0"),
     ("color", "vec4", "rgb: linear albedo, a: 1"),
-    ("extra", "vec4", "reserved for body parameters' offsets; zero"),
+    ("extra", "vec4", "x: lane length (m; > 0 wraps forward travel), yzw: 0"),
 ])
 
 # Baked clip frame of one node: local translation, rotation, scale.
