@@ -20,10 +20,22 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def cmd_render(args: argparse.Namespace) -> int:
-    from .render import render_template
+    from .render import render_scene, render_template
 
+    if args.scene:
+        if args.template or args.clip:
+            raise CrowdError("--scene renders the scene's own templates and clips; "
+                             "drop --template/--clip")
+        out, drawn = render_scene(args.scene, instances=args.instances, time=args.time,
+                                  size=args.size or (1280, 720),
+                                  out=args.out or "out/crowd.png")
+        print(f"wrote {out} ({drawn} people in view)")
+        return 0
+    if args.instances is not None:
+        raise CrowdError("--instances needs --scene")
     out = render_template(template=args.template, clip=args.clip, time=args.time,
-                          size=args.size, view=args.view, out=args.out)
+                          size=args.size or (800, 1000), view=args.view,
+                          out=args.out or "out/render.png")
     print(f"wrote {out}")
     return 0
 
@@ -44,20 +56,53 @@ def cmd_mannequin(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_segment(args: argparse.Namespace) -> int:
+    import json
+
+    from . import gltf_io
+    from .png import write_png
+    from .rig import find_rig
+    from .segmentation import picture, segment
+
+    tpl = gltf_io.load(args.template)
+    rig = find_rig(tpl, args.roles)
+    seg = segment(tpl, rig)
+    counts = seg.counts()
+    for note in rig.notes:
+        print(f"crowd segment: note: {note}", file=sys.stderr)
+    if args.out:
+        out = write_png(args.out, picture(tpl, seg, rig, args.size))
+        # With --json, stdout carries only the JSON document.
+        print(f"wrote {out}", file=sys.stderr if args.json else sys.stdout)
+    if args.json:
+        print(json.dumps({"template": str(args.template), "segments": counts,
+                          "vertices": tpl.num_vertices}, indent=2))
+        return 0
+    print(f"{tpl.name}: {tpl.num_vertices} vertices")
+    print(f"{'segment':<12} {'vertices':>8} {'share':>7}")
+    for name, n in counts.items():
+        print(f"{name:<12} {n:>8} {100.0 * n / max(tpl.num_vertices, 1):>6.1f}%")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="crowd", description="Differently sized, animated people from one skinned template.")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("render", help="render a template posed at one time to a PNG")
+    p = sub.add_parser("render", help="render a template, or a scene's crowd, at one time to a "
+                                      "PNG")
+    p.add_argument("--scene", help="a scene .toml: render its crowd on the GPU passes")
+    p.add_argument("--instances", type=int, help="with --scene: this many people instead")
     p.add_argument("--template", help="a skinned .glb/.gltf (default: the female mannequin)")
     p.add_argument("--clip", help="clip to play (default: 'walk' if there is one, else the "
                                   "first clip; 'none' for the bind pose)")
     p.add_argument("--time", type=float, default=0.35, help="seconds into the clip")
-    p.add_argument("--size", type=_size, default=(800, 1000), help="WIDTHxHEIGHT pixels")
+    p.add_argument("--size", type=_size, help="WIDTHxHEIGHT pixels (default 800x1000, "
+                                               "scenes 1280x720)")
     p.add_argument("--view", default="three_quarter",
                    choices=["front", "back", "side", "three_quarter"])
-    p.add_argument("--out", default="out/render.png", help="PNG to write")
+    p.add_argument("--out", help="PNG to write (default out/render.png, scenes out/crowd.png)")
     p.set_defaults(func=cmd_render)
 
     p = sub.add_parser("mannequin", help="build the default mannequin as a skinned .glb")
@@ -67,6 +112,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--all", action="store_true",
                    help="regenerate every shipped mannequin (scenes/mannequin_*.glb)")
     p.set_defaults(func=cmd_mannequin)
+
+    p = sub.add_parser("segment", help="segment a template into body parts (paper §3.2): a "
+                                       "picture and the vertex count per segment")
+    p.add_argument("template", help="a skinned humanoid .glb/.gltf")
+    p.add_argument("--out", default="out/segments.png",
+                   help="PNG of the segments, front and side views ('' for none)")
+    p.add_argument("--size", type=_size, default=(480, 800),
+                   help="WIDTHxHEIGHT pixels of each of the two views")
+    p.add_argument("--roles", help="TOML file mapping roles to joint names "
+                                   "(role = \"joint name\"), overriding detection")
+    p.add_argument("--json", action="store_true",
+                   help='print {"template", "segments": {name: count}, "vertices"} as JSON')
+    p.set_defaults(func=cmd_segment)
     return parser
 
 

@@ -64,3 +64,29 @@ def render_template(template: str | Path | None = None, clip: str | None = None,
     tpl = gltf_io.load(path)
     frame = render_frame(tpl, pick_clip(tpl, clip), time, size, view)
     return write_png(out, frame.rgb)
+
+
+def render_scene(scene: str | Path, instances: int | None = None, time: float = 0.0,
+                 size: tuple[int, int] = (1280, 720), out: str | Path = "out/crowd.png"
+                 ) -> tuple[Path, int]:
+    """Render a scene's crowd at `time` on the GPU passes; returns (PNG path, people drawn)."""
+    from . import gltf_io
+    from .crowdscene import build_groups, scene_camera
+    from .gpu.crowd_gpu import CrowdGPU, render_frame
+    from .png import write_png
+    from .scene import load_scene
+
+    sc = load_scene(scene)
+    templates = {sex: gltf_io.load(path) for sex, path in sc.templates.items()}
+    groups = build_groups(sc, templates, instances)
+    pipelines = []
+    for g in groups:
+        gpu = CrowdGPU(g.template, g.baked)
+        gpu.set_crowd(g.crowd, g.colors)
+        pipelines.append(gpu)
+    cam = scene_camera(sc, *size)
+    rgb = render_frame(pipelines, time, cam)
+    drawn = int(sum(p.visible().sum() for p in pipelines))
+    for p in pipelines:
+        p.release()
+    return write_png(out, rgb), drawn

@@ -11,7 +11,7 @@ import pytest
 from conftest import MODELS, MODELS_MISSING
 from crowd import gltf_io
 from crowd.crowdpose import Crowd, bake_clips, bake_error, crowd_palette, sample_baked
-from crowd.gpu.crowd_gpu import CrowdGPU
+from crowd.gpu.crowd_gpu import CrowdGPU, render_frame
 from crowd.gpu import layout
 from crowd.skinning import linear_blend_skin
 from helpers import cylinder_chain
@@ -151,7 +151,7 @@ def test_crowd_frame_draws_each_person_where_numpy_puts_it():
     gpu.pose(0.4)
     gpu.skin()
     cam = Camera.framing(gpu.positions().reshape(-1, 3), 320, 240, view="three_quarter")
-    img = gpu.frame(0.4, cam)
+    img = render_frame([gpu], 0.4, cam)
     bg = np.round(np.asarray(BACKGROUND) * 255)
     drawn = np.abs(img.astype(float) - bg).max(axis=-1) > 3
     ys, xs = np.nonzero(drawn)

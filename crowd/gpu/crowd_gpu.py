@@ -241,23 +241,6 @@ class CrowdGPU:
         cmd = np.frombuffer(self.commands.read(), DRAW_COMMAND)[:self.count]
         return cmd["instance_count"] > 0
 
-    def frame(self, time: float, camera: Camera) -> np.ndarray:
-        """One whole frame offscreen: pose, skin, cull, draw -> (H, W, 3) uint8 picture."""
-        self.pose(time)
-        self.skin()
-        self.cull(camera)
-        fbo, resolve = _frame_targets(self.ctx, camera.width, camera.height)
-        fbo.use()
-        self.ctx.enable(moderngl.DEPTH_TEST)
-        self.ctx.disable(moderngl.CULL_FACE)
-        fbo.clear(*BACKGROUND, 1.0, depth=1.0)
-        self.draw(camera)
-        self.ctx.copy_framebuffer(resolve, fbo)
-        h, w = camera.height, camera.width
-        rgb = np.frombuffer(resolve.read(components=3, alignment=1), np.uint8).reshape(h, w, 3)
-        context.check_gl_error(self.ctx, "crowd frame")
-        return np.ascontiguousarray(rgb[::-1])
-
     # -- read-back ----------------------------------------------------------------------------
 
     def _read(self, buf: moderngl.Buffer) -> np.ndarray:
@@ -283,6 +266,30 @@ class CrowdGPU:
         for buf in [*self._people, *self._static.values()]:
             buf.release()
         self._people = []
+
+
+def render_frame(pipelines: list[CrowdGPU], time: float, camera: Camera) -> np.ndarray:
+    """One whole frame offscreen: pose, skin and cull every pipeline, then draw them all into
+    one framebuffer -> (H, W, 3) uint8, row 0 at the top."""
+    if not pipelines:
+        raise ValueError("render_frame needs at least one pipeline")
+    ctx = pipelines[0].ctx
+    for p in pipelines:
+        p.pose(time)
+        p.skin()
+        p.cull(camera)
+    fbo, resolve = _frame_targets(ctx, camera.width, camera.height)
+    fbo.use()
+    ctx.enable(moderngl.DEPTH_TEST)
+    ctx.disable(moderngl.CULL_FACE)
+    fbo.clear(*BACKGROUND, 1.0, depth=1.0)
+    for p in pipelines:
+        p.draw(camera)
+    ctx.copy_framebuffer(resolve, fbo)
+    h, w = camera.height, camera.width
+    rgb = np.frombuffer(resolve.read(components=3, alignment=1), np.uint8).reshape(h, w, 3)
+    context.check_gl_error(ctx, "crowd frame")
+    return np.ascontiguousarray(rgb[::-1])
 
 
 @functools.lru_cache(maxsize=4)

@@ -1,0 +1,103 @@
+"""From a Scene to the people in it: who is which sex, where they stand, what they play, what
+colour they wear. Everything follows from the scene's seed. Pure numpy; the GPU side is
+`crowd.gpu.crowd_gpu`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Camera, look_at, perspective
+from .crowdpose import BakedClips, Crowd, bake_clips
+from .scene import Scene, SceneError, place_people
+from .template import Template
+
+
+@dataclass
+class Group:
+    """The people of one template.
+
+    index : (n,) their positions in the whole crowd (0 .. count-1).
+    colors : (n, 3) linear albedo.
+    """
+
+    sex: str
+    template: Template
+    baked: BakedClips
+    crowd: Crowd
+    colors: np.ndarray
+    index: np.ndarray
+
+
+def clothing_colors(n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) linear RGB: varied hues, muted like clothes, never black or white."""
+    h = rng.random(n)
+    s = rng.uniform(0.25, 0.65, n)
+    v = rng.uniform(0.35, 0.85, n)
+    k = (np.array([5.0, 3.0, 1.0])[None] + h[:, None] * 6) % 6
+    rgb = v[:, None] - v[:, None] * s[:, None] * np.clip(np.minimum(k, 4 - k), 0, 1)
+    return rgb ** 2.2  # sRGB-ish picks, stored linear as the shader expects
+
+
+def build_groups(scene: Scene, templates: dict[str, Template], count: int | None = None
+                 ) -> list[Group]:
+    """Split the scene's people by sex and give each a place, a clip, a phase and a speed.
+
+    templates : loaded templates by sex (those the scene needs).
+    count : overrides the scene's head count (e.g. `--instances`).
+    """
+    n = count if count is not None else scene.count
+    rng = np.random.default_rng(scene.seed)
+    female = rng.random(n) < scene.female_fraction
+    place = place_people(scene.layout, n, rng)
+    weights = np.asarray(scene.motion.weights, dtype=np.float64)
+    clip_pick = rng.choice(len(scene.motion.clips), size=n, p=weights / weights.sum())
+    speed = rng.uniform(*scene.motion.speed, n)
+    unit_phase = rng.random(n)
+    along = rng.random(n)
+    colors = clothing_colors(n, rng)
+    groups = []
+    for sex, members in (("female", np.nonzero(female)[0]), ("male", np.nonzero(~female)[0])):
+        if members.size == 0:
+            continue
+        tpl = templates[sex]
+        names = [c.name for c in tpl.clips]
+        missing = [c for c in scene.motion.clips if c not in names]
+        if missing:
+            raise SceneError(scene.path or scene.name, "motion.clips",
+                             f"{tpl.name} has no clip {missing[0]!r} (it has {names})")
+        baked = bake_clips(tpl, scene.motion.clips)
+        clip = clip_pick[members]
+        lane = place.lane_length[members]
+        # A lane walker's phase says how far along its lane it is; anyone else's is a point
+        # in its clip.
+        walk_speed = np.linalg.norm(baked.stride[clip], axis=1) / baked.duration[clip]
+        lane_time = np.where(walk_speed > 0, lane / np.maximum(walk_speed, 1e-9), 0.0)
+        span = np.where(lane_time > 0, lane_time, baked.duration[clip])
+        if scene.motion.phase == "random":
+            phase = unit_phase[members] * span
+        else:
+            phase = np.full(members.size, float(scene.motion.phase))
+        # A clip that walks in place cannot carry anyone along a lane: spread those people
+        # along it instead.
+        position = place.position[members].copy()
+        heading = place.heading[members]
+        still = (lane > 0) & (walk_speed == 0)
+        forward = np.stack([np.sin(heading), np.zeros_like(heading), np.cos(heading)], -1)
+        position[still] += forward[still] * (along[members][still] * lane[still])[:, None]
+        crowd = Crowd(clip=clip, phase=phase, speed=speed[members], position=position,
+                      heading=heading, lane_length=np.where(walk_speed > 0, lane, 0.0))
+        groups.append(Group(sex, tpl, baked, crowd, colors[members], members))
+    return groups
+
+
+def scene_camera(scene: Scene, width: int, height: int) -> Camera:
+    """The scene's camera for a width x height picture."""
+    eye = np.asarray(scene.camera.eye)
+    target = np.asarray(scene.camera.target)
+    dist = float(np.linalg.norm(eye - target))
+    far = dist + 200.0
+    return Camera(look_at(eye, target), perspective(np.radians(scene.camera.fov),
+                                                    width / height, 0.1, far), width, height)
