@@ -34,8 +34,8 @@ class Group:
 def clothing_colors(n: int, rng: np.random.Generator) -> np.ndarray:
     """(n, 3) linear RGB: varied hues, muted like clothes, never black or white."""
     h = rng.random(n)
-    s = rng.uniform(0.25, 0.65, n)
-    v = rng.uniform(0.35, 0.85, n)
+    s = rng.uniform(0.2, 0.5, n)
+    v = rng.uniform(0.3, 0.8, n)
     k = (np.array([5.0, 3.0, 1.0])[None] + h[:, None] * 6) % 6
     rgb = v[:, None] - v[:, None] * s[:, None] * np.clip(np.minimum(k, 4 - k), 0, 1)
     return rgb ** 2.2  # sRGB-ish picks, stored linear as the shader expects

@@ -151,7 +151,7 @@ def test_crowd_frame_draws_each_person_where_numpy_puts_it():
     gpu.pose(0.4)
     gpu.skin()
     cam = Camera.framing(gpu.positions().reshape(-1, 3), 320, 240, view="three_quarter")
-    img = render_frame([gpu], 0.4, cam)
+    img = render_frame([gpu], 0.4, cam, floor=False)
     bg = np.round(np.asarray(BACKGROUND) * 255)
     drawn = np.abs(img.astype(float) - bg).max(axis=-1) > 3
     ys, xs = np.nonzero(drawn)

@@ -268,9 +268,28 @@ class CrowdGPU:
         self._people = []
 
 
-def render_frame(pipelines: list[CrowdGPU], time: float, camera: Camera) -> np.ndarray:
-    """One whole frame offscreen: pose, skin and cull every pipeline, then draw them all into
-    one framebuffer -> (H, W, 3) uint8, row 0 at the top."""
+def draw_floor(ctx: moderngl.Context, camera: Camera, centre: np.ndarray, half: float) -> None:
+    """A square of floor at y = 0 (side 2 * half m around centre's xz), fading with distance."""
+    prog = shaders.program(ctx, "floor.vert", "floor.frag")
+    prog["u_view_proj"].write(camera.view_proj.T.astype(np.float32).tobytes())
+    prog["u_eye"].value = tuple(float(x) for x in camera.eye)
+    prog["u_centre"].value = (float(centre[0]), float(centre[2]))
+    prog["u_half"].value = float(half)
+    prog["u_background"].value = BACKGROUND
+    prog["u_fade"].value = float(half)
+    vao = _floor_vao(ctx, prog)
+    vao.render(moderngl.TRIANGLE_STRIP, vertices=4)
+
+
+@functools.lru_cache(maxsize=2)
+def _floor_vao(ctx: moderngl.Context, prog: moderngl.Program) -> moderngl.VertexArray:
+    return ctx.vertex_array(prog, [])
+
+
+def render_frame(pipelines: list[CrowdGPU], time: float, camera: Camera,
+                 floor: bool = True) -> np.ndarray:
+    """One whole frame offscreen: pose, skin and cull every pipeline, then draw the floor and
+    them all into one framebuffer -> (H, W, 3) uint8, row 0 at the top."""
     if not pipelines:
         raise ValueError("render_frame needs at least one pipeline")
     ctx = pipelines[0].ctx
@@ -283,6 +302,9 @@ def render_frame(pipelines: list[CrowdGPU], time: float, camera: Camera) -> np.n
     ctx.enable(moderngl.DEPTH_TEST)
     ctx.disable(moderngl.CULL_FACE)
     fbo.clear(*BACKGROUND, 1.0, depth=1.0)
+    if floor:
+        target = camera.eye + np.linalg.inv(camera.view)[:3, :3] @ np.array([0.0, 0.0, -1.0])
+        draw_floor(ctx, camera, target, half=max(60.0, 4.0 * float(camera.eye[1])))
     for p in pipelines:
         p.draw(camera)
     ctx.copy_framebuffer(resolve, fbo)
