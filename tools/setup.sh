@@ -15,8 +15,14 @@ done
 if [ ${#missing[@]} -gt 0 ]; then
   echo "setup: installing Debian packages: ${missing[*]}"
   if [ "$(id -u)" -eq 0 ]; then sudo=""; else sudo="sudo"; fi
-  $sudo apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}"
+  log=$(mktemp)
+  if ! { $sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y \
+         -qq --no-install-recommends "${missing[@]}"; } >"$log" 2>&1; then
+    cat "$log" >&2
+    echo "setup: could not install ${missing[*]}" >&2
+    exit 1
+  fi
+  rm -f "$log"
 fi
 
 py=${PYTHON:-python3}
@@ -34,4 +40,13 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   .venv/bin/python -m pip install -q --upgrade pip
   .venv/bin/python -m pip install -q -e ".[test,window]"
   touch "$stamp"
+fi
+
+# The Khronos glTF-Validator checks the .glb files we write (tests skip without it). Node is
+# optional: a machine without it, or without the npm registry, just skips those tests.
+validator=.venv/node/node_modules/gltf-validator
+if [ ! -d "$validator" ] && command -v npm >/dev/null 2>&1; then
+  echo "setup: installing the glTF-Validator (npm gltf-validator) into .venv/node"
+  npm install --silent --no-audit --no-fund --prefix .venv/node gltf-validator@2.0.0-dev.3.10 \
+    >/dev/null 2>&1 || echo "setup: could not install gltf-validator; its tests will skip"
 fi
