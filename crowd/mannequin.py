@@ -181,11 +181,9 @@ REGIONS = {
     "chest": ("spine_2", "spine_3", "clavicle_l", "clavicle_r"),
     "neck": ("spine_3", "neck", "head", "clavicle_l", "clavicle_r"),
     "head": ("neck", "head"),
-    "upper_arm_l": ("spine_3", "clavicle_l", "upper_arm_l", "forearm_l"),
-    "forearm_l": ("upper_arm_l", "forearm_l", "hand_l"),
+    "arm_l": ("spine_3", "clavicle_l", "upper_arm_l", "forearm_l", "hand_l"),
     "hand_l": ("forearm_l", "hand_l"),
-    "thigh_l": ("pelvis", "spine_1", "thigh_l", "calf_l"),
-    "calf_l": ("thigh_l", "calf_l", "foot_l"),
+    "leg_l": ("pelvis", "spine_1", "thigh_l", "calf_l", "foot_l"),
     "foot_l": ("calf_l", "foot_l", "toe_l"),
 }
 for _name in [n for n in REGIONS if n.endswith("_l")]:
@@ -227,13 +225,13 @@ def _body(sex: str, m: dict[str, float], skel: Skeleton, gain: dict[str, float])
     if female:
         rows = [
             (bottom, 0.085, 0.065, 0.07, 0.0, 2.0),
-            (bottom + 0.015, 0.14, 0.078, 0.085, 0.0, 2.2),
-            (yb + 0.01, 0.165 * gh, 0.085 * gh, 0.09 * gh, 0.0, 2.3),
+            (bottom + 0.015, 0.115, 0.078, 0.085, 0.0, 2.2),
+            (yb + 0.01, 0.165, 0.085, 0.09, 0.0, 2.3),
             (yt + 0.04, 0.5 * hb, 0.09, 0.095, 0.0, 2.3),
-            (yw, 0.5 * wb * gw, 0.52 * wd * gw, 0.48 * wd * gw, 0.0, 2.25),
+            (yw, 0.5 * wb, 0.52 * wd, 0.48 * wd, 0.0, 2.25),
             (y10 + 0.01, 0.45 * wb, 0.095, 0.095, 0.0, 2.25),
             (ych - 0.05, 0.5 * cb, 0.09, 0.10, 0.0, 2.3),
-            (ych, 0.5 * cb * gc, 0.085 * gc, 0.105 * gc, 0.0, 2.4),
+            (ych, 0.5 * cb, 0.085, 0.105, 0.0, 2.4),
             (yax, 0.54 * cb, 0.08, 0.10, 0.0, 2.5),
             (yss - 0.03, 0.47 * ba, 0.07, 0.085, 0.0, 2.6),
             (yac, 0.44 * ba, 0.058, 0.065, -0.005, 2.5),
@@ -243,13 +241,13 @@ def _body(sex: str, m: dict[str, float], skel: Skeleton, gain: dict[str, float])
     else:
         rows = [
             (bottom, 0.085, 0.065, 0.07, 0.0, 2.0),
-            (bottom + 0.015, 0.135, 0.085, 0.085, 0.0, 2.2),
-            (yb + 0.01, 0.165 * gh, 0.092 * gh, 0.092 * gh, 0.0, 2.3),
+            (bottom + 0.015, 0.11, 0.085, 0.085, 0.0, 2.2),
+            (yb + 0.01, 0.165, 0.092, 0.092, 0.0, 2.3),
             (yt + 0.04, 0.49 * hb, 0.10, 0.095, 0.0, 2.3),
-            (yw, 0.5 * wb * gw, 0.52 * wd * gw, 0.48 * wd * gw, 0.0, 2.25),
+            (yw, 0.5 * wb, 0.52 * wd, 0.48 * wd, 0.0, 2.25),
             (y10 + 0.01, 0.49 * wb, 0.115, 0.11, 0.0, 2.3),
             (ych - 0.06, 0.52 * cb, 0.11, 0.115, 0.0, 2.4),
-            (ych, 0.5 * cb * gc, 0.105 * gc, 0.125 * gc, 0.0, 2.5),
+            (ych, 0.5 * cb, 0.105, 0.125, 0.0, 2.5),
             (yax, 0.54 * cb, 0.10, 0.12, 0.0, 2.6),
             (yss - 0.03, 0.47 * ba, 0.08, 0.09, 0.0, 2.7),
             (yac, 0.44 * ba, 0.065, 0.07, -0.005, 2.5),
@@ -257,6 +255,11 @@ def _body(sex: str, m: dict[str, float], skel: Skeleton, gain: dict[str, float])
             (ycv, 0.07, 0.055, 0.06, -0.015, 2.0),
         ]
     rows = np.array(rows)
+    # A gain scales its landmark's row fully and the rows beside it halfway (in log), so the
+    # calibration widens a region instead of raising a ridge. Rows 2, 4, 7: hip, waist, chest.
+    for row, gain_ in ((2, gh), (4, gw), (7, gc)):
+        rows[row, 1:4] *= gain_
+        rows[[row - 1, row + 1], 1:4] *= np.sqrt(gain_)
     y0, y1 = rows[0, 0], rows[-1, 0]
     trows = np.column_stack([(rows[:, 0] - y0) / (y1 - y0), rows[:, 1:4], np.zeros(len(rows)),
                              rows[:, 4:6]])
@@ -265,10 +268,10 @@ def _body(sex: str, m: dict[str, float], skel: Skeleton, gain: dict[str, float])
     # Buttocks and bust (pecs): ellipsoids blended into the torso.
     if female:
         butt = sdf.Ellipsoid((0.068, yb + 0.02, -0.07), np.array((0.085, 0.095, 0.078)) * gh)
-        bust_c, bust_r = (0.088, ych - 0.005, 0.085), (0.062, 0.06, 0.052)
+        bust_c, bust_r = (0.084, ych - 0.012, 0.074), (0.062, 0.058, 0.044)
     else:
         butt = sdf.Ellipsoid((0.064, yb + 0.025, -0.07), np.array((0.078, 0.088, 0.068)) * gh)
-        bust_c, bust_r = (0.075, ych + 0.03, 0.085), (0.08, 0.06, 0.035)
+        bust_c, bust_r = (0.07, ych + 0.03, 0.085), (0.085, 0.065, 0.03)
     turn = np.radians(14.0)  # breasts and pecs face a little outward
     bust_axes = np.array([[np.cos(turn), 0, -np.sin(turn)], [0, 1, 0],
                           [np.sin(turn), 0, np.cos(turn)]])
@@ -289,11 +292,11 @@ def _body(sex: str, m: dict[str, float], skel: Skeleton, gain: dict[str, float])
     hb2, hl2 = 0.5 * m["headbreadth"], 0.5 * m["headlength"]    # the female/male mean size
     cranium = leaf("head", sdf.Ellipsoid((0, s - 0.095 * k, -0.005), (hb2, 0.095 * k, hl2)))
     jaw_w = 0.056 if female else 0.062
-    face = leaf("head", sdf.Ellipsoid((0, s - 0.155 * k, 0.028), (jaw_w, 0.072 * k, 0.066)))
+    face = leaf("head", sdf.Ellipsoid((0, s - 0.152 * k, 0.022), (jaw_w, 0.07 * k, 0.066)))
     chin = leaf("head", sdf.Ellipsoid((0, s - 0.203 * k, 0.058),
                                       (0.03 if female else 0.036, 0.024, 0.03)))
-    nose = leaf("head", sdf.RoundCone((0, s - 0.12 * k, 0.09), 0.007,
-                                      (0, s - 0.142 * k, 0.1), 0.01))
+    nose = leaf("head", sdf.RoundCone((0, s - 0.122 * k, 0.086), 0.006,
+                                      (0, s - 0.14 * k, 0.094), 0.009))
     ear = leaf("head", sdf.Ellipsoid((hb2 - 0.002, s - 0.13 * k, -0.012), (0.012, 0.028, 0.018)))
     head = sdf.Union([(cranium, 0.0), (face, 0.05), (chin, 0.03), (nose, 0.015), (ear, 0.012),
                       (sdf.Mirror(ear), 0.012)])
@@ -303,21 +306,23 @@ def _body(sex: str, m: dict[str, float], skel: Skeleton, gain: dict[str, float])
     sh, el, wr = p[J["upper_arm_l"]], p[J["forearm_l"]], p[J["hand_l"]]
     ra = m["bicepscircumferenceflexed"] / (2 * np.pi) * g["upper_arm"]
     rw = m["wristcircumference"] / (2 * np.pi) * g["wrist"]
-    upper = leaf("upper_arm_l", _sweep(sh, el, (0, 0, 1), [
-        (-0.25, 1.0 * ra, 1.05 * ra, 1.05 * ra, 0, 0, 2.0),
+    # The arm is straight in the bind pose, so one sweep from shoulder to wrist: two sweeps
+    # meeting at the elbow would bulge there (a smooth union of coincident surfaces adds k/4).
+    arm_len = float(np.linalg.norm(wr - sh))
+    te = float(np.linalg.norm(el - sh)) / arm_len
+    limb = leaf("arm_l", _sweep(sh, wr, (0, 0, 1), [
+        (-0.12, 1.0 * ra, 1.05 * ra, 1.05 * ra, 0, 0, 2.0),
         (0.0, 1.0 * ra, 1.05 * ra, 1.05 * ra, 0, 0, 2.0),
-        (0.5, 0.93 * ra, 1.07 * ra, 1.0 * ra, 0, 0, 2.0),
-        (0.88, 0.78 * ra, 0.78 * ra, 0.82 * ra, 0, 0, 2.0),
-        (1.1, 0.74 * ra, 0.74 * ra, 0.78 * ra, 0, 0, 2.0)]))
-    deltoid = leaf("upper_arm_l", sdf.Ellipsoid(sh + d * 0.03 + (0, 0.012, 0),
-                                                (0.075, 0.052, 0.056 if female else 0.062),
-                                                np.stack([d, np.cross((0, 0, 1), d), (0, 0, 1)])))
-    forearm = leaf("forearm_l", _sweep(el, wr, (0, 0, 1), [
-        (-0.1, 0.74 * ra, 0.76 * ra, 0.76 * ra, 0, 0, 2.0),
-        (0.25, 0.72 * ra, 0.86 * ra, 0.86 * ra, 0, 0, 2.0),
-        (0.65, 0.52 * ra, 0.66 * ra, 0.64 * ra, 0, 0, 2.0),
+        (0.5 * te, 0.93 * ra, 1.07 * ra, 1.0 * ra, 0, 0, 2.0),
+        (0.88 * te, 0.78 * ra, 0.78 * ra, 0.82 * ra, 0, 0, 2.0),
+        (te, 0.74 * ra, 0.74 * ra, 0.78 * ra, 0, 0, 2.0),
+        (te + 0.25 * (1 - te), 0.72 * ra, 0.86 * ra, 0.86 * ra, 0, 0, 2.0),
+        (te + 0.65 * (1 - te), 0.52 * ra, 0.66 * ra, 0.64 * ra, 0, 0, 2.0),
         (1.0, 0.70 * rw, 1.2 * rw, 1.2 * rw, 0, 0, 2.0),
-        (1.08, 0.70 * rw, 1.2 * rw, 1.2 * rw, 0, 0, 2.0)]))
+        (1.0 + 0.08 * (1 - te), 0.70 * rw, 1.2 * rw, 1.2 * rw, 0, 0, 2.0)]))
+    deltoid = leaf("arm_l", sdf.Ellipsoid(sh + d * 0.03 + (0, 0.012, 0),
+                                          (0.075, 0.052, 0.056 if female else 0.062),
+                                          np.stack([d, np.cross((0, 0, 1), d), (0, 0, 1)])))
     ax = _hand_axes(d)
     e_, nrm_, th_ = ax
     pl, hl, hb_ = m["palmlength"], m["handlength"], m["handbreadth"]
@@ -333,35 +338,36 @@ def _body(sex: str, m: dict[str, float], skel: Skeleton, gain: dict[str, float])
     thumb_tip = thumb_base + e_ * 0.058 + th_ * 0.04 + nrm_ * 0.018
     thumb = leaf("hand_l", sdf.RoundCone(thumb_base, 0.016, thumb_tip, 0.0095))
     hand = sdf.Union([(palm, 0.0), (mitten, 0.012), (thumb, 0.014)])
-    arm = sdf.Union([(deltoid, 0.0), (upper, 0.04), (forearm, 0.03), (hand, 0.02)])
+    arm = sdf.Union([(deltoid, 0.0), (limb, 0.04), (hand, 0.02)])
 
     # Left leg.
     hip, knee, ankle = p[J["thigh_l"]], p[J["calf_l"]], p[J["foot_l"]]
     rt = m["thighcircumference"] / (2 * np.pi) * g["thigh"]
     rc = m["calfcircumference"] / (2 * np.pi) * g["calf"]
     rk = m["anklecircumference"] / (2 * np.pi) * g["ankle"]
-    lt = hip[1] - knee[1]
-    tf = (hip[1] - (yc - THIGH_BELOW_CROTCH)) / lt
-    thigh = leaf("thigh_l", _sweep(hip, knee, (0, 0, 1), [
-        # du < 0 moves the section outward (u = e x front points to the body's midline), so
-        # the thighs part just below the crotch
-        (-0.12, 0.80 * rt, 0.85 * rt, 0.9 * rt, -0.008, 0, 2.0),
+    # One sweep from hip to ankle for the same reason as the arm; tk is the knee's place.
+    leg_len = hip[1] - ankle[1]
+    tk = (hip[1] - knee[1]) / leg_len
+    tf = (hip[1] - (yc - THIGH_BELOW_CROTCH)) / leg_len
+    lc = knee[1] - ankle[1]
+    # du < 0 moves the section outward (u = e x front points to the body's midline), so the
+    # thighs part just below the crotch. The knee follows the thigh; only the calf belly
+    # scales with the calf girth and only the part above the ankle with the ankle girth, so
+    # each gain moves one landmark.
+    limb_leg = leaf("leg_l", _sweep(hip, ankle, (0, 0, 1), [
+        (-0.06, 0.80 * rt, 0.85 * rt, 0.9 * rt, -0.008, 0, 2.0),
         (0.0, 0.86 * rt, 0.98 * rt, 1.04 * rt, -0.01, 0, 2.1),
         (tf, 0.86 * rt, 1.02 * rt, 1.1 * rt, -0.01, 0, 2.1),
-        (0.55, 0.77 * rt, 0.82 * rt, 0.80 * rt, 0.0, 0, 2.1),
-        (0.88, 0.60 * rt, 0.62 * rt, 0.60 * rt, 0.0, 0, 2.0),
-        (1.0, 0.55 * rt, 0.56 * rt, 0.55 * rt, 0.0, 0, 2.0),
-        (1.1, 0.52 * rt, 0.52 * rt, 0.52 * rt, 0.0, 0, 2.0)]))
-    kneecap = leaf("calf_l", sdf.Ellipsoid(knee + (0, 0.012, 0.038), (0.03, 0.036, 0.022)))
-    lc = knee[1] - ankle[1]
-    calf = leaf("calf_l", _sweep(knee, ankle, (0, 0, 1), [
-        (-0.1, 0.86 * rc, 0.84 * rc, 0.86 * rc, 0, 0, 2.0),
-        (0.05, 0.86 * rc, 0.78 * rc, 0.90 * rc, 0, -0.004, 2.0),
-        (0.28, 0.94 * rc, 0.74 * rc, 1.22 * rc, 0, -0.006, 2.0),
-        (0.62, 0.68 * rc, 0.58 * rc, 0.78 * rc, 0, -0.004, 2.0),
-        (1.0 - 0.06 / lc, 0.94 * rk, 0.90 * rk, 1.05 * rk, 0, 0, 2.0),
+        (0.55 * tk, 0.77 * rt, 0.82 * rt, 0.80 * rt, 0.0, 0, 2.1),
+        (0.88 * tk, 0.60 * rt, 0.62 * rt, 0.60 * rt, 0.0, 0, 2.0),
+        (tk, 0.55 * rt, 0.56 * rt, 0.55 * rt, 0.0, 0, 2.0),
+        (tk + 0.08 * (1 - tk), 0.56 * rt, 0.5 * rt, 0.6 * rt, 0, -0.004, 2.0),
+        (tk + 0.3 * (1 - tk), 0.92 * rc, 0.72 * rc, 1.12 * rc, 0, -0.008, 2.0),
+        (tk + 0.62 * (1 - tk), 0.68 * rc, 0.58 * rc, 0.76 * rc, 0, -0.004, 2.0),
+        (1.0 - 0.06 / leg_len, 0.94 * rk, 0.90 * rk, 1.05 * rk, 0, 0, 2.0),
         (1.0, 1.0 * rk, 0.95 * rk, 1.05 * rk, 0, 0, 2.0),
-        (1.1, 1.0 * rk, 0.95 * rk, 1.0 * rk, 0, 0, 2.0)]))
+        (1.0 + 0.05 * (1 - tk), 1.0 * rk, 0.95 * rk, 1.0 * rk, 0, 0, 2.0)]))
+    kneecap = leaf("leg_l", sdf.Ellipsoid(knee + (0, 0.012, 0.026), (0.03, 0.034, 0.02)))
     fl, fb = m["footlength"], m["footbreadthhorizontal"]
     heel_b = m["heelbreadth"]
     toe_dir = _unit(skel.tips["toe_l"] - ankle * (1, 0, 1))
@@ -376,12 +382,12 @@ def _body(sex: str, m: dict[str, float], skel: Skeleton, gain: dict[str, float])
           (1.0, 0.45 * fb, 0.013, 0.013, 0, 0.013 - sink, 2.4)]
     foot = leaf("foot_l", _sweep(heel_pt + toe_dir * c0, heel_pt + toe_dir * (fl - c1),
                                  (0, 1, 0), fr, cap0=c0, cap1=c1))
-    leg = sdf.Union([(thigh, 0.0), (kneecap, 0.03), (calf, 0.05), (foot, 0.035)])
+    leg = sdf.Union([(limb_leg, 0.0), (kneecap, 0.025), (foot, 0.035)])
 
     legs = sdf.Union([(leg, 0.0), (sdf.Mirror(leg), 0.0)])
     arms = sdf.Union([(arm, 0.0), (sdf.Mirror(arm), 0.0)])
-    trunk = sdf.Union([(torso, 0.0), (buttocks, 0.05), (busts, 0.06), (neck, 0.04),
-                       (head, 0.035), (arms, 0.035), (legs, 0.03)])
+    trunk = sdf.Union([(torso, 0.0), (buttocks, 0.05), (busts, 0.08), (neck, 0.04),
+                       (head, 0.035), (arms, 0.05), (legs, 0.045)])
     return Body(sdf.Floor(trunk, 0.0, 0.004), leaves)
 
 
@@ -479,7 +485,7 @@ def girth_slices(m: dict[str, float], skel: Skeleton) -> dict[str, list[Slice]]:
     out["thigh"] = [Slice(on_leg(y_thigh), up, 0.14)]
     knee_y, ankle_y = p[J["calf_l"]][1], p[J["foot_l"]][1]
     lc = knee_y - ankle_y
-    out["calf"] = [Slice(on_leg(y), up, 0.1) for y in ankle_y + lc * np.linspace(0.4, 0.85, 7)]
+    out["calf"] = [Slice(on_leg(y), up, 0.1) for y in ankle_y + lc * np.linspace(0.45, 0.8, 7)]
     out["ankle"] = [Slice(on_leg(y), up, 0.08)
                     for y in np.linspace(ankle_y + 0.04, ankle_y + 0.4 * lc, 7)]
     d = _unit(p[J["forearm_l"]] - p[J["upper_arm_l"]])

@@ -108,7 +108,7 @@ def measure(t, m):
     knee, ankle = j["calf_l"], j["foot_l"]
     lc = knee[1] - ankle[1]
     out["calf"] = max(tape(p, tri, on_segment_at_height(knee, ankle, y), up)
-                      for y in ankle[1] + lc * np.linspace(0.4, 0.85, 19))
+                      for y in ankle[1] + lc * np.linspace(0.45, 0.8, 19))
     out["ankle"] = min(tape(p, tri, on_segment_at_height(knee, ankle, y), up)
                        for y in np.linspace(ankle[1] + 0.04, ankle[1] + 0.4 * lc, 19))
     sh, el, wr = j["upper_arm_l"], j["forearm_l"], j["hand_l"]
