@@ -85,6 +85,17 @@ def cmd_segment(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .demo import run_demo
+    from .resources import scenes_dir
+
+    scene = Path(args.scene) if args.scene else scenes_dir() / "plaza.toml"
+    run_demo(scene, instances=args.instances, seed=args.seed, size=args.size or (1280, 720),
+             frames=args.frames, screenshot=Path(args.screenshot) if args.screenshot else None,
+             out_dir=Path(args.out_dir))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="crowd", description="Differently sized, animated people from one skinned template.")
@@ -125,6 +136,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true",
                    help='print {"template", "segments": {name: count}, "vertices"} as JSON')
     p.set_defaults(func=cmd_segment)
+    p = sub.add_parser("demo", help="the crowd in a window (offscreen frames without a "
+                                    "display)")
+    p.add_argument("--scene", help="scene .toml (default: the shipped plaza)")
+    p.add_argument("--instances", type=int, help="people to show (default: the scene's count, "
+                                                 "fewer on a software renderer)")
+    p.add_argument("--seed", type=int, help="population seed (default: the scene's)")
+    p.add_argument("--size", type=_size, help="WIDTHxHEIGHT (default 1280x720)")
+    p.add_argument("--frames", type=int, help="run this many frames, then exit")
+    p.add_argument("--screenshot", help="save the last frame to this PNG")
+    p.add_argument("--out-dir", default="out/demo",
+                   help="where frames go when there is no display")
+    p.set_defaults(func=cmd_demo)
     return parser
 
 

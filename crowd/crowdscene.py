@@ -21,6 +21,8 @@ class Group:
 
     index : (n,) their positions in the whole crowd (0 .. count-1).
     colors : (n, 3) linear albedo.
+    measurements : key -> (n,) mm of each person's body, and percentiles : key -> (n,) their
+        percentile in the survey of their sex; None when everyone has the template's body.
     """
 
     sex: str
@@ -29,6 +31,8 @@ class Group:
     crowd: Crowd
     colors: np.ndarray
     index: np.ndarray
+    measurements: dict[str, np.ndarray] | None = None
+    percentiles: dict[str, np.ndarray] | None = None
 
 
 def clothing_colors(n: int, rng: np.random.Generator) -> np.ndarray:

@@ -180,3 +180,25 @@ def test_lane_walkers_wrap_on_gpu_as_in_numpy():
     assert np.all((tr[wrapped, 0, 2] >= 0) & (tr[wrapped, 0, 2] < 7.0))
     assert tr[~wrapped, 0, 2].max() > 7.0
     compare(tpl, baked, crowd, 5.0, CrowdGPU(tpl, baked))
+
+
+def test_vertex_colours_replace_person_colours():
+    from crowd.camera import Camera
+
+    tpl = cylinder_chain(lengths=(0.4, 0.4))
+    baked = bake_clips(tpl)
+    gpu = CrowdGPU(tpl, baked)
+    gpu.set_crowd(random_crowd(3, 1, np.random.default_rng(9), spread=1.0),
+                  np.full((3, 3), 0.5))
+    gpu.pose(0.0)
+    gpu.skin()
+    cam = Camera.framing(gpu.positions().reshape(-1, 3), 200, 160)
+    grey = render_frame([gpu], 0.0, cam, floor=False)
+    lower = tpl.positions[:, 1] < 0.4
+    gpu.set_vertex_colors(np.where(lower[:, None], [0.9, 0.05, 0.05], [0.05, 0.05, 0.9]))
+    split = render_frame([gpu], 0.0, cam, floor=False)
+    drawn = np.abs(grey.astype(int) - grey[0, 0].astype(int)).max(axis=-1) > 10
+    red = (split[..., 0].astype(int) - split[..., 2] > 60) & drawn
+    blue = (split[..., 2].astype(int) - split[..., 0] > 60) & drawn
+    assert red.sum() > 100 and blue.sum() > 100
+    assert np.abs(grey[drawn].astype(int)[:, 0] - grey[drawn][:, 2]).max() < 40

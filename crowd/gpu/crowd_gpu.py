@@ -74,6 +74,9 @@ class CrowdGPU:
         self.root_bind = culling.bind_joint_positions(template)[self.root_joint]
         self.radius = culling.reach_radius(template)
         self.indices = self.ctx.buffer(template.triangles.astype(np.uint32).tobytes())
+        self.vertex_colors = self.ctx.buffer(reserve=16 * self.num_vertices)
+        self.vertex_colors.clear()
+        self.use_vertex_colors = False
         self._upload_template()
         self.count = 0
         self._people: list[moderngl.Buffer] = []
@@ -229,11 +232,24 @@ class CrowdGPU:
         self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT
                                 | moderngl.COMMAND_BARRIER_BIT)
 
+    def set_vertex_colors(self, colors: np.ndarray | None) -> None:
+        """Colour every person per template vertex ((V, 3) linear RGB), or None for each
+        person's own colour."""
+        self.use_vertex_colors = colors is not None
+        if colors is not None:
+            c = np.ones((self.num_vertices, 4), np.float32)
+            c[:, :3] = colors
+            self.vertex_colors.write(c.tobytes())
+
     def draw(self, camera: Camera) -> None:
         """Draw every person's command into the bound framebuffer (one indirect multi-draw;
         culled people have no instance and cost nothing)."""
-        self.draw_prog["u_view_proj"].write(camera.view_proj.T.astype(np.float32).tobytes())
-        self.draw_prog["u_eye"].value = tuple(float(x) for x in camera.eye)
+        prog = self.draw_prog
+        prog["u_view_proj"].write(camera.view_proj.T.astype(np.float32).tobytes())
+        prog["u_eye"].value = tuple(float(x) for x in camera.eye)
+        prog["u_vertex_colors"].value = self.use_vertex_colors
+        prog["u_stride"].value = self.stride
+        self.vertex_colors.bind_to_storage_buffer(layout.BINDINGS["VERTEX_COLORS"])
         self.vao.render_indirect(self.commands, moderngl.TRIANGLES, count=self.count)
 
     def visible(self) -> np.ndarray:
@@ -263,6 +279,7 @@ class CrowdGPU:
 
     def release(self) -> None:
         self.indices.release()
+        self.vertex_colors.release()
         for buf in [*self._people, *self._static.values()]:
             buf.release()
         self._people = []
@@ -276,7 +293,7 @@ def draw_floor(ctx: moderngl.Context, camera: Camera, centre: np.ndarray, half: 
     prog["u_centre"].value = (float(centre[0]), float(centre[2]))
     prog["u_half"].value = float(half)
     prog["u_background"].value = BACKGROUND
-    prog["u_fade"].value = float(half)
+    prog["u_fade"].value = 0.8 * float(half)
     vao = _floor_vao(ctx, prog)
     vao.render(moderngl.TRIANGLE_STRIP, vertices=4)
 
@@ -286,27 +303,36 @@ def _floor_vao(ctx: moderngl.Context, prog: moderngl.Program) -> moderngl.Vertex
     return ctx.vertex_array(prog, [])
 
 
-def render_frame(pipelines: list[CrowdGPU], time: float, camera: Camera,
-                 floor: bool = True) -> np.ndarray:
-    """One whole frame offscreen: pose, skin and cull every pipeline, then draw the floor and
-    them all into one framebuffer -> (H, W, 3) uint8, row 0 at the top."""
+def draw_frame(pipelines: list[CrowdGPU], time: float, camera: Camera,
+               fbo: moderngl.Framebuffer, floor: bool = True) -> None:
+    """Pose, skin and cull every pipeline, then draw the floor and them all into `fbo` (an
+    offscreen target or a window's screen)."""
     if not pipelines:
-        raise ValueError("render_frame needs at least one pipeline")
+        raise ValueError("draw_frame needs at least one pipeline")
     ctx = pipelines[0].ctx
     for p in pipelines:
         p.pose(time)
         p.skin()
         p.cull(camera)
-    fbo, resolve = _frame_targets(ctx, camera.width, camera.height)
     fbo.use()
     ctx.enable(moderngl.DEPTH_TEST)
     ctx.disable(moderngl.CULL_FACE)
     fbo.clear(*BACKGROUND, 1.0, depth=1.0)
     if floor:
-        target = camera.eye + np.linalg.inv(camera.view)[:3, :3] @ np.array([0.0, 0.0, -1.0])
-        draw_floor(ctx, camera, target, half=max(60.0, 4.0 * float(camera.eye[1])))
+        ahead = camera.eye + np.linalg.inv(camera.view)[:3, :3] @ np.array([0.0, 0.0, -1.0])
+        draw_floor(ctx, camera, ahead, half=max(150.0, 8.0 * float(camera.eye[1])))
     for p in pipelines:
         p.draw(camera)
+
+
+def render_frame(pipelines: list[CrowdGPU], time: float, camera: Camera,
+                 floor: bool = True) -> np.ndarray:
+    """One whole frame offscreen -> (H, W, 3) uint8, row 0 at the top."""
+    ctx = pipelines[0].ctx if pipelines else None
+    if ctx is None:
+        raise ValueError("render_frame needs at least one pipeline")
+    fbo, resolve = _frame_targets(ctx, camera.width, camera.height)
+    draw_frame(pipelines, time, camera, fbo, floor)
     ctx.copy_framebuffer(resolve, fbo)
     h, w = camera.height, camera.width
     rgb = np.frombuffer(resolve.read(components=3, alignment=1), np.uint8).reshape(h, w, 3)

@@ -84,6 +84,7 @@ BINDINGS = {
     "OUT_POSITIONS": 7,
     "OUT_NORMALS": 8,
     "COMMANDS": 9,
+    "VERTEX_COLORS": 10,
 }
 
 
