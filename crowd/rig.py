@@ -642,6 +642,10 @@ def _resolve(sk: _Skeleton, mapping: dict[str, str], source: str) -> dict[str, i
                                    + (f" (did you mean {', '.join(map(repr, close))}?)"
                                       if close else ""))
         out[role] = index[name]
+    spine = sorted(int(r[6:]) for r in out if r.startswith("spine_"))
+    if spine != list(range(1, len(spine) + 1)):
+        raise RigError(source, f"spine joints must be numbered spine_1..spine_n without gaps; "
+                               f"got {', '.join(f'spine_{i}' for i in spine)}")
     seen: dict[int, str] = {}
     for role, j in out.items():
         if j in seen:

@@ -1,38 +1,44 @@
 """Mesh segmentation in the joints' LCS (paper §3.2.3-3.2.5): one segment id per vertex.
 
-Main regions first, each taking its vertices from what is left, in this order:
+The cuts are made in the T posture of §3.2.4 (`t_posture`): on each side the clavicle and the
+upper arm are turned about the body's front axis until their bones are horizontal, skinned by
+linear blend skinning. Arms that hang close to the body (A-pose) move away from the torso and
+thighs, and the vertices an arm drags along (a shoulder, the side of the chest) sit where any
+other binding of the same body puts them in that posture. Main regions, each taking its
+vertices from those still free, in this order:
 
-1. **head**: beyond the head joint (x >= 0 in its LCS, whose +X continues the neck), and the
-   vertices above the base of the neck that mostly follow the head (its weights, with its
-   descendants', >= MAJOR_WEIGHT), since the plane through the skull's base would cut off the
-   jaw. A vertex that mostly follows an arm or a leg is never head.
-2. **arms** (§3.2.4): the upper arms are first raised to horizontal with linear blend skinning,
-   turning each about the body's front axis through its shoulder joint, so arms that hang
-   close to the body (A-pose) move away from the torso and thighs. In that T posture an arm is
-   what lies beyond the plane through the shoulder joint tilted ARM_CUT_DEG from the arm
-   towards the head (the paper's 45° rotation about the shoulder), among the vertices that
-   mostly follow the arm. Re-binding the same body in T-pose gives the same arm.
+1. **head**: the vertices above the neck's base that mostly follow the head (its joints hold at
+   least MAJOR_WEIGHT), and those past the head joint's plane (x >= 0 in its LCS, whose +X
+   continues the neck: the paper's S_H) unless they mostly follow an arm or a leg. The plane
+   alone would cut off the jaw: the head joint sits at the skull's base, above the chin.
+2. **arms**: beyond the plane through the shoulder (in the T posture) tilted ARM_CUT_DEG from
+   the arm towards the head (the paper's 45° turn about the upper arm), among the vertices that
+   mostly follow the arm.
 3. **legs**: below the pelvis joint (x < 0 in the pelvis LCS, whose +X points up the spine)
-   among the vertices that mostly follow the legs; left and right by the side of the pelvis
+   among the vertices that mostly follow the legs; left or right by the side of the pelvis
    joint they lie on (the paper's split in the pelvis LCS).
 4. **torso**: the rest.
 
-Then the smaller segments inside each region, from the leaf joint of its chain up (foot, calf,
-thigh; hand, forearm, upper arm; neck, spine joints, pelvis): joint k takes the region's
-remaining vertices with 0 <= x < |bone k| in its LCS (between the joint and its child); the
-leaf segment (foot, hand) takes everything beyond its parent's far end (x >= |bone| in the calf
-or forearm LCS, i.e. past the ankle or wrist plane, heel and toes included). A vertex no filter
-takes (the buttock above the hip plane, the shoulder cap inside the shoulder plane) goes to
-the segment of the region whose joints carry most of its weight, or the region's root segment
-(pelvis, upper arm, thigh) when none carries any.
+Then the smaller segments of each region along its chain (thigh, calf, foot; upper arm,
+forearm, hand; pelvis, spine_1..n, neck), from the leaf up: each takes the region's remaining
+vertices past the cut at its joint, and the root takes what is left. In a straight chain the cut
+at a joint is the paper's filter, the plane x = |bone| of the parent's LCS, so a segment spans
+0 <= x < |bone| of its own joint. Where two bones meet at an angle, their two perpendicular
+planes would leave a wedge unclaimed on one side and claimed twice on the other, so the cut is
+their mitre (the plane through the joint halfway between them) and neighbours share one
+boundary. Leaf joints continue their parent's direction: the hand begins at the wrist's plane,
+the foot (heel included) at the ankle's. The arms' own segments are cut in the bind pose, in
+their bind-pose LCS; the rest in the T posture, which leaves their joints where they are.
 
-Skin weights decide only by majority (MAJOR_WEIGHT), never by mere presence, so the small
-"defected" weights a hand-painted skin spreads over other limbs (§3.2.1) cannot pull a vertex
-into the wrong limb. Vertices at one position (UV or normal seams, `mesh.weld_map`) all get the
-label of the group's first vertex, so the segments never open a crack.
+Skin weights decide by majority only (MAJOR_WEIGHT), never by mere presence, and a limb's weight
+below DEFECT_WEIGHT does not move a vertex into the T posture, so the near-zero "defected"
+weights a hand-painted skin spreads over other limbs (§3.2.1) cannot pull a vertex into the
+wrong limb. Vertices at one position (UV or normal seams, `mesh.weld_map`) all take the label of
+the group's first vertex, so the segments never open a crack.
 
-Spine segments: the top spine joint's (where the arms branch) is the chest; those below it
-form the abdomen; `Segmentation.joint` keeps which spine joint took each vertex.
+The segment names are fixed (SEGMENTS) whatever the rig: the top spine joint's segment (where
+the arms branch) is the chest and the segments of the spine joints below it form the abdomen;
+`Segmentation.joint` keeps which joint took each vertex (which spine joint, say).
 """
 
 from __future__ import annotations
@@ -69,8 +75,8 @@ class Segmentation:
     regions : (V,) uint8 index into REGIONS (the main region a segment was cut from).
     joint : (V,) int32 skin joint of the chain joint that took the vertex (pelvis, spine_k,
         neck, head, upper_arm, forearm, hand, thigh, calf or foot).
-    t_pose : (V, 3) float64 the bind-pose positions with the upper arms raised to horizontal,
-        where the arm regions were cut.
+    t_pose : (V, 3) float64 the vertices in the T posture (`t_posture`), where everything but
+        the arms' own segments was cut.
     """
 
     labels: np.ndarray
@@ -196,14 +202,16 @@ def t_posture(template: Template, rig: Rig) -> tuple[np.ndarray, dict[str, np.nd
 
 
 def segment(template: Template, rig: Rig | None = None) -> Segmentation:
-    """Segment `template` (its bind pose) with `rig` (found with `rig.find_rig` if None)."""
+    """Segment `template`'s bind pose (see the module docstring) with `rig`, found with
+    `rig.find_rig` when None (which raises RigError for a skeleton that is not humanoid)."""
     rig = rig if rig is not None else find_rig(template)
     pos = template.positions.astype(np.float64)
     v = pos.shape[0]
     chains = _chains(rig)
     chain_joints = [k for chain in chains.values() for _, k in chain]
     owner = _owners(rig, chain_joints)
-    # cw[v, i]: weight vertex v gives chain joint i with the joints it owns (V, K).
+    # cw[v, i]: weight vertex v gives chain joint i and the joints it owns (V, K); a region
+    # "follows" the weights of its chain's joints.
     idx = owner[template.joints.astype(np.int64)]                                  # (V, 4)
     flat = np.arange(v)[:, None] * len(chain_joints) + idx
     cw = np.bincount(flat.ravel(), weights=template.weights.astype(np.float64).ravel(),
@@ -212,10 +220,6 @@ def segment(template: Template, rig: Rig | None = None) -> Segmentation:
     limb_weight = {name: cw[:, [col[k] for _, k in chain]].sum(axis=1)
                    for name, chain in chains.items()}
 
-    # Everything is cut in the T posture (§3.2.4), where the joints of the head, torso and legs
-    # are where they were and the vertices the arms drag along (a shoulder, the side of the
-    # chest) are where a T-pose binding of the same body has them; only the arms' own
-    # segments are cut in the bind pose, in their bind-pose LCS.
     t_pose, shoulders = t_posture(template, rig)
 
     def x_in(k: int) -> np.ndarray:
@@ -223,9 +227,7 @@ def segment(template: Template, rig: Rig | None = None) -> Segmentation:
 
     region = np.full(v, REGION_ID["torso"], dtype=np.uint8)
     free = np.ones(v, dtype=bool)
-    # The head joint sits at the skull's base, above the chin: its plane alone would cut the
-    # jaw off, so the vertices that mostly follow the head count too, from the neck's base up.
-    # Past the plane, a vertex is head unless it mostly follows an arm or a leg (a raised hand).
+    # Past the head's plane a vertex is head unless it mostly follows a limb (a raised hand).
     limbs = np.maximum.reduce([limb_weight[f"{part}_{s}"] for part in ("arm", "leg")
                                for s in SIDES])
     past_plane = (x_in(rig.roles["head"]) >= 0) & (limbs < MAJOR_WEIGHT)
@@ -234,12 +236,11 @@ def segment(template: Template, rig: Rig | None = None) -> Segmentation:
     region[head] = REGION_ID["head"]
     free &= ~head
 
+    tilt = np.radians(ARM_CUT_DEG)
     for s in SIDES:
-        shoulder = shoulders[s]
         outward = (1.0 if s == "l" else -1.0) * rig.left
-        tilt = np.radians(ARM_CUT_DEG)
         normal = np.cos(tilt) * outward + np.sin(tilt) * rig.up
-        arm = (free & ((t_pose - shoulder) @ normal > 0)
+        arm = (free & ((t_pose - shoulders[s]) @ normal > 0)
                & (limb_weight[f"arm_{s}"] >= MAJOR_WEIGHT))
         region[arm] = REGION_ID[f"arm_{s}"]
         free &= ~arm

@@ -126,6 +126,61 @@ def random_frames(tpl: Template, seed: int = 0) -> Template:
                                inverse_bind=ibm.astype(np.float32))
 
 
+def add_joint(tpl: Template, parent: str, name: str, toward: str | None = None,
+              fraction: float = 0.5) -> Template:
+    """A new skin joint under joint `parent`, `fraction` of the way to joint `toward` (or, for
+    an end site, that far again along the parent's own bone), weighting no vertex yet."""
+    names = tpl.joint_names()
+    world = global_matrices(local_matrices(rest_pose(tpl)), tpl.node_parents)[0]
+    p_node = tpl.skin_joints[names.index(parent)]
+    p_pos = world[p_node, :3, 3]
+    if toward is not None:
+        target = world[tpl.skin_joints[names.index(toward)], :3, 3]
+    else:
+        target = 2 * p_pos - world[tpl.node_parents[p_node], :3, 3]
+    new_world = world[p_node].copy()
+    new_world[:3, 3] = p_pos + fraction * (target - p_pos)
+    t, q, sc = decompose_trs(np.linalg.inv(world[p_node]) @ new_world)
+    return dataclasses.replace(
+        tpl, node_names=tpl.node_names + [name],
+        node_parents=np.append(tpl.node_parents, p_node).astype(np.int32),
+        node_translations=np.vstack([tpl.node_translations, t]).astype(np.float32),
+        node_rotations=np.vstack([tpl.node_rotations, q]).astype(np.float32),
+        node_scales=np.vstack([tpl.node_scales, sc]).astype(np.float32),
+        skin_joints=np.append(tpl.skin_joints, tpl.num_nodes).astype(np.int32),
+        inverse_bind=np.concatenate([tpl.inverse_bind,
+                                     np.linalg.inv(new_world)[None].astype(np.float32)]))
+
+
+def end_sites(tpl: Template) -> Template:
+    """Mixamo-style end joints no vertex follows: HeadTop_End, toe ends, fingertip ends."""
+    tips = ["head", "ball_l", "ball_r"] + [f"{f}_03_{s}" for f in ("thumb", "index", "middle",
+                                                                   "ring", "pinky")
+                                           for s in "lr"]
+    for tip in tips:
+        tpl = add_joint(tpl, tip, f"{tip}_end", fraction=0.6)
+    return tpl
+
+
+def twist_bones(tpl: Template) -> Template:
+    """Unreal-style twist joints halfway down the long bones, as siblings of the next joint,
+    carrying the weight of the far half of their parent's vertices."""
+    for bone, nxt in (("upperarm", "lowerarm"), ("lowerarm", "hand"), ("thigh", "calf"),
+                      ("calf", "foot")):
+        for s in "lr":
+            tpl = add_joint(tpl, f"{bone}_{s}", f"{bone}_twist_01_{s}", f"{nxt}_{s}", 0.5)
+            names = tpl.joint_names()
+            a, b, twist = (names.index(n) for n in (f"{bone}_{s}", f"{nxt}_{s}",
+                                                    f"{bone}_twist_01_{s}"))
+            ends = np.linalg.inv(tpl.inverse_bind[[a, b]].astype(np.float64))[:, :3, 3]
+            along = (tpl.positions - ends[0]) @ (ends[1] - ends[0]) / np.sum(
+                (ends[1] - ends[0]) ** 2)
+            joints = tpl.joints.copy()
+            joints[(joints == a) & (along[:, None] > 0.5)] = twist
+            tpl = dataclasses.replace(tpl, joints=joints)
+    return tpl
+
+
 def rot_x(deg: float) -> np.ndarray:
     return quat_to_matrix(quat_from_axis_angle(np.array([1.0, 0, 0]), np.radians(deg)))
 
@@ -145,7 +200,10 @@ CHANGES = {
     "tilted": lambda t: rigid(t, tilted(), (-1.2, 4.0, 0.7)),
     "random_frames": random_frames,
     "mixamo_names": mixamo,
-    "all_at_once": lambda t: rigid(random_frames(mixamo(t), seed=3), tilted(), (0.4, -2, 5)),
+    "end_sites": end_sites,
+    "twist_bones": twist_bones,
+    "all_at_once": lambda t: rigid(random_frames(mixamo(end_sites(t)), seed=3), tilted(),
+                                   (0.4, -2, 5)),
 }
 MOTION = {"z_up": rot_x(90.0), "turned_and_moved": rot_y(37.0), "tilted": tilted(),
           "all_at_once": tilted()}
@@ -197,14 +255,14 @@ def test_roles_and_frames_survive_a_changed_rig(models_dir, change):
     posed = pose_template(changed, None, [0.0]).positions[0]
     assert np.abs(posed - changed.positions).max() < 1e-4
     rig0, rig1 = find_rig(base), find_rig(changed)
-    assert rig1.roles == rig0.roles
+    assert rig1.roles == rig0.roles  # added joints come after the body's own
     rot = MOTION.get(change, np.eye(3))
     for a0, a1 in ((rig0.up, rig1.up), (rig0.front, rig1.front), (rig0.left, rig1.left)):
         np.testing.assert_allclose(a1, rot @ a0, atol=1e-5)
     # Every joint's LCS sees every vertex where it did before, within 0.05 mm: float32 bind
     # matrices metres from the origin move a joint by ~1 µm, which turns a 7 cm bone (the
     # pelvis's) by ~15 µrad.
-    for j in range(base.num_joints):
+    for j in rig0.roles.values():
         np.testing.assert_allclose(rig1.to_local(j, changed.positions),
                                    rig0.to_local(j, base.positions), atol=5e-5)
 
@@ -347,6 +405,7 @@ def test_partial_mapping_overrides_one_role(models_dir, tmp_path):
     ("hand_l = 3\n", r"key 'hand_l': expected a joint name \(string\), got int"),
     ('hand_l = "hand_l"\nhand_r = "hand_l"\n', r"hand_r and hand_l are both 'hand_l'"),
     ('hand_l = "hand_l\n', r"roles\.toml: not valid TOML"),
+    ('spine_2 = "spine_02"\n', r"numbered spine_1\.\.spine_n without gaps; got spine_2"),
 ])
 def test_bad_mapping_files(models_dir, tmp_path, text, match):
     tpl = load(models_dir, "makehuman/makehuman_female.glb")
