@@ -34,8 +34,12 @@ from . import sdf, surface
 from .mesh import vertex_normals
 from .skinning import global_matrices, linear_blend_skin
 from .template import Channel, Clip, Template
-from .transforms import matrix_to_quat, quat_from_axis_angle, quat_multiply, quat_to_matrix
-from .transforms import trs_matrix
+from .transforms import (
+    matrix_to_quat,
+    quat_from_axis_angle,
+    quat_multiply,
+    trs_matrix,
+)
 
 SEXES = ("female", "male")
 POSES = ("a", "t")
@@ -349,7 +353,6 @@ def _body(sex: str, m: dict[str, float], skel: Skeleton, gain: dict[str, float])
     leg_len = hip[1] - ankle[1]
     tk = (hip[1] - knee[1]) / leg_len
     tf = (hip[1] - (yc - THIGH_BELOW_CROTCH)) / leg_len
-    lc = knee[1] - ankle[1]
     # du < 0 moves the section outward (u = e x front points to the body's midline), so the
     # thighs part just below the crotch. The knee follows the thigh; only the calf belly
     # scales with the calf girth and only the part above the ankle with the ankle girth, so
@@ -407,7 +410,7 @@ def field_girth(field: sdf.Primitive, center, normal, radius: float,
     `normal`: the convex-hull perimeter of the inside region connected to `center`, with the
     outline found to sub-sample precision along the sampling rows and columns."""
     center = np.asarray(center, dtype=np.float64)
-    frame = sdf._frame(normal, (0, 0, 1) if abs(normal[2]) < 0.9 else (1, 0, 0))
+    frame = sdf.frame(normal, (0, 0, 1) if abs(normal[2]) < 0.9 else (1, 0, 0))
     e1, e2 = frame[0], frame[1]
     n = samples
     a = np.linspace(-radius, radius, n)
@@ -431,11 +434,10 @@ def field_girth(field: sdf.Primitive, center, normal, radius: float,
         comp = grown
     outline = []
     for axis in (0, 1):
-        c0 = comp if axis == 0 else comp
         i0 = (slice(None, -1), slice(None)) if axis == 0 else (slice(None), slice(None, -1))
         i1 = (slice(1, None), slice(None)) if axis == 0 else (slice(None), slice(1, None))
         for src, dst in ((i0, i1), (i1, i0)):
-            edge = c0[src] & ~inside[dst]
+            edge = comp[src] & ~inside[dst]
             f0, f1 = f[src][edge], f[dst][edge]
             t = f0 / (f0 - f1)
             ii, jj = np.nonzero(edge)
@@ -824,10 +826,12 @@ def _clips(mesh: _Mesh, joints, weights, pose: str) -> tuple[list[Clip], dict]:
     if pose == "t":
         q = _rebind_rotations(q, t_pose_rotations(), offsets)
         qi = _rebind_rotations(qi, t_pose_rotations(), offsets)
-    clips = [Clip("walk", _channels(q, root, t_walk)), Clip("idle", _channels(qi, root_i, t_idle))]
+    clips = [Clip("walk", _channels(q, root, t_walk)),
+             Clip("idle", _channels(qi, root_i, t_idle))]
     meta = {
-        "walk": {"loop": True, "duration_s": WALK_CYCLE_S, "stride_m": round(speed * WALK_CYCLE_S, 6),
-                 "speed_mps": round(speed, 6), "root_motion": "pelvis +Z"},
+        "walk": {"loop": True, "duration_s": WALK_CYCLE_S,
+                 "stride_m": round(speed * WALK_CYCLE_S, 6), "speed_mps": round(speed, 6),
+                 "root_motion": "pelvis +Z"},
         "idle": {"loop": True, "duration_s": IDLE_CYCLE_S, "root_motion": "none"},
     }
     return clips, meta

@@ -90,7 +90,7 @@ class Profile:
                 + (-2 * u3 + 3 * u2) * self.values[i + 1] + (u3 - u2) * h * self.slopes[i + 1])
 
 
-def _frame(axis: np.ndarray, front: np.ndarray) -> np.ndarray:
+def frame(axis: np.ndarray, front: np.ndarray) -> np.ndarray:
     """(3, 3) rows (u, w, e): e along axis, w = front made perpendicular to e, u = e x w."""
     e = np.asarray(axis, dtype=np.float64)
     e = e / np.linalg.norm(e)
@@ -182,7 +182,7 @@ class Sweep(Primitive):
         self.a = np.asarray(a, dtype=np.float64)
         self.b = np.asarray(b, dtype=np.float64)
         self.length = float(np.linalg.norm(self.b - self.a))
-        self.frame = _frame(self.b - self.a, front)
+        self.frame = frame(self.b - self.a, front)
         if profile.values.shape[1] != len(self.COLUMNS):
             raise ValueError(f"Sweep profile needs columns {self.COLUMNS}, got "
                              f"{profile.values.shape[1]}")
@@ -250,6 +250,16 @@ class Floor(Primitive):
         return -smooth_min(-self.inner(p), p[:, 1] - self.y0, self.k)
 
 
+def in_box(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Indices (K,) int64 of the points p (P, 3) inside the box [lo, hi], narrowed one axis at a
+    time so the later tests run on the few points the earlier ones kept."""
+    idx = np.nonzero((p[:, 0] >= lo[0]) & (p[:, 0] <= hi[0]))[0]
+    for axis in (1, 2):
+        q = p[idx, axis]
+        idx = idx[(q >= lo[axis]) & (q <= hi[axis])]
+    return idx
+
+
 class Union(Primitive):
     """Primitives merged in order: value = smooth_min(value so far, primitive, blend).
 
@@ -270,7 +280,7 @@ class Union(Primitive):
         # positive `outside` until some part claims them; the sign is right either way.
         value = np.full(p.shape[0], self.outside)
         for prim, blend in self.parts:
-            near = np.nonzero(np.all((p >= prim.lo) & (p <= prim.hi), axis=1))[0]
+            near = in_box(p, prim.lo, prim.hi)
             if near.size:
                 value[near] = smooth_min(value[near], prim(p[near]), blend)
         return value
@@ -285,7 +295,7 @@ def nearest_label(leaves: list[tuple[int, Primitive]], p: np.ndarray) -> np.ndar
     best = np.full(p.shape[0], np.inf)
     label = np.full(p.shape[0], -1, dtype=np.int64)
     for lab, prim in leaves:
-        near = np.nonzero(np.all((p >= prim.lo) & (p <= prim.hi), axis=1))[0]
+        near = in_box(p, prim.lo, prim.hi)
         if near.size == 0:
             continue
         d = prim(p[near])

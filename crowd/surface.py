@@ -5,8 +5,9 @@ grid edge whose ends differ in sign, so the mesh is closed by construction and i
 near-square; splitting each quad along its shorter diagonal gives well-shaped triangles. Plain
 surface nets make non-manifold edges where two sheets pass through one cell (features thinner
 than a cell, such as fingers); here each cell gets one vertex per sheet, with the ambiguous
-faces resolved by a rule both neighbouring cells agree on. Vertices are then moved onto the zero set by Newton
-steps and spread evenly over it by tangential Laplacian relaxation, which keeps the shape
+faces resolved by a rule both neighbouring cells agree on. Vertices are then moved onto the
+zero set by Newton steps and spread evenly over it by tangential Laplacian relaxation, which
+keeps the shape
 exact instead of shrinking it as plain smoothing would.
 """
 
@@ -24,6 +25,13 @@ _CORNERS = np.array([[(k >> a) & 1 for a in range(3)] for k in range(8)])
 _EDGES = np.array([(a, a | (1 << bit)) for a in range(8) for bit in range(3)
                    if not a & (1 << bit)])  # (12, 2) corner pairs, low corner first
 _EDGE_INDEX = {(int(a), int(b)): i for i, (a, b) in enumerate(_EDGES)}
+
+
+def _root(parent: list[int], i: int) -> int:
+    """Union-find root of i."""
+    while parent[i] != i:
+        i = parent[i]
+    return i
 
 
 def _component_table() -> np.ndarray:
@@ -51,11 +59,6 @@ def _component_table() -> np.ndarray:
         inside = [(config >> k) & 1 for k in range(8)]
         parent = list(range(12))
 
-        def find(i: int) -> int:
-            while parent[i] != i:
-                i = parent[i]
-            return i
-
         crossing = [inside[a] != inside[b] for a, b in _EDGES]
         for ring in faces:
             edges = [_EDGE_INDEX[tuple(sorted((ring[i], ring[(i + 1) % 4])))] for i in range(4)]
@@ -68,11 +71,11 @@ def _component_table() -> np.ndarray:
             else:
                 links = []
             for u, v in links:
-                parent[find(u)] = find(v)
+                parent[_root(parent, u)] = _root(parent, v)
         roots = {}
         for e in range(12):
             if crossing[e]:
-                table[config, e] = roots.setdefault(find(e), len(roots))
+                table[config, e] = roots.setdefault(_root(parent, e), len(roots))
     return table
 
 
@@ -198,7 +201,7 @@ def vertex_neighbour_mean(p: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return total / np.maximum(degree, 1)[:, None]
 
 
-def relax(field: Field, p: np.ndarray, triangles: np.ndarray, iterations: int = 6,
+def relax(field: Field, p: np.ndarray, triangles: np.ndarray, iterations: int = 4,
           rate: float = 0.5) -> np.ndarray:
     """Tangential Laplacian relaxation with re-projection: evens out the triangles while every
     vertex stays on the zero set. p : (V, 3) -> (V, 3)."""
@@ -207,8 +210,8 @@ def relax(field: Field, p: np.ndarray, triangles: np.ndarray, iterations: int = 
         nrm = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
         move = vertex_neighbour_mean(p, triangles) - p
         move -= np.einsum("pi,pi->p", move, nrm)[:, None] * nrm
-        p = project(field, p + rate * move, iterations=2)
-    return p
+        p = project(field, p + rate * move, iterations=1)
+    return project(field, p, iterations=3)
 
 
 @dataclass

@@ -18,8 +18,8 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull
 
 from crowd import gltf_io, mannequin, sdf, surface
-from crowd.skinning import global_matrices, local_matrices, pose_template
 from crowd.animation import rest_pose
+from crowd.skinning import global_matrices, local_matrices, pose_template
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -194,7 +194,8 @@ def test_proportions_match_ansur_means(sex, committed, means):
     got = measure(t, means[sex])
     for name, var in MEASURES.items():
         target = means[sex][var]
-        assert abs(got[name] / target - 1) <= TOL, f"{sex} {name}: {got[name]:.1f} mm vs {target:.1f}"
+        assert abs(got[name] / target - 1) <= TOL, \
+            f"{sex} {name}: {got[name]:.1f} mm vs {target:.1f}"
 
 
 @pytest.mark.parametrize("key", CASES, ids=lambda k: "-".join(k))
