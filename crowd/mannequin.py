@@ -177,17 +177,19 @@ class Body:
     leaves: list[tuple[int, sdf.Primitive]]
 
 
-# Region label -> the joints allowed to influence vertices nearest that region's primitives.
+# Region label -> the joints whose bones may seed the weights of vertices nearest that region's
+# primitives. The trunk regions share one set, so a vertex's weights never jump where the
+# nearest primitive changes; limbs reach the trunk only through the smoothing.
+_TRUNK = ("pelvis", "spine_1", "spine_2", "spine_3", "neck", "clavicle_l", "clavicle_r")
 REGIONS = {
-    "torso": ("pelvis", "spine_1", "spine_2", "spine_3", "neck", "clavicle_l", "clavicle_r",
-              "upper_arm_l", "upper_arm_r", "thigh_l", "thigh_r"),
-    "hips": ("pelvis", "spine_1", "thigh_l", "thigh_r"),
-    "chest": ("spine_2", "spine_3", "clavicle_l", "clavicle_r"),
+    "torso": _TRUNK,
+    "hips": _TRUNK + ("thigh_l", "thigh_r"),
+    "chest": _TRUNK,
     "neck": ("spine_3", "neck", "head", "clavicle_l", "clavicle_r"),
     "head": ("neck", "head"),
-    "arm_l": ("spine_3", "clavicle_l", "upper_arm_l", "forearm_l", "hand_l"),
+    "arm_l": ("clavicle_l", "upper_arm_l", "forearm_l", "hand_l"),
     "hand_l": ("forearm_l", "hand_l"),
-    "leg_l": ("pelvis", "spine_1", "thigh_l", "calf_l", "foot_l"),
+    "leg_l": ("pelvis", "thigh_l", "calf_l", "foot_l"),
     "foot_l": ("calf_l", "foot_l", "toe_l"),
 }
 for _name in [n for n in REGIONS if n.endswith("_l")]:
@@ -569,17 +571,18 @@ def _bone_segments(skel: Skeleton) -> tuple[np.ndarray, np.ndarray]:
 
 
 def skin_weights(positions: np.ndarray, triangles: np.ndarray, region: np.ndarray,
-                 skel: Skeleton, smooth_iterations: int = 12
+                 skel: Skeleton, smooth_iterations: int = 30
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Four smooth influences per vertex.
 
     positions : (V, 3) bind-pose vertices; triangles : (T, 3); region : (V,) index into
     REGION_NAMES. Returns joints (V, 4) uint16 and weights (V, 4) float32 (rows sum to 1).
 
-    A joint may influence a vertex only if the vertex's region allows it and the joint is not
-    on the body's other side (|x| > 1 cm): a left-thigh vertex never follows the right leg.
-    Raw weights fall off as distance^-4 to the bone segments; Laplacian smoothing over the
-    mesh then blends them across joints, and the four largest are kept and renormalised.
+    Seed weights fall off as distance^-4 to the bones of the joints the vertex's region allows;
+    Laplacian smoothing over the mesh blends them across joints and regions. A side's joints
+    then fade out over the 2 cm about the midline (x = 0), so a vertex more than 1 cm into the
+    body's right never follows a left joint, without a step in the weights at the crotch.
+    The four largest weights are kept and renormalised.
     """
     a, b = _bone_segments(skel)
     ab = b - a                                                     # (J, 3)
@@ -587,24 +590,23 @@ def skin_weights(positions: np.ndarray, triangles: np.ndarray, region: np.ndarra
     t = np.clip(np.einsum("vjk,jk->vj", ap, ab) / np.einsum("jk,jk->j", ab, ab), 0.0, 1.0)
     dist = np.linalg.norm(ap - t[..., None] * ab, axis=-1)         # (V, J)
 
-    allowed_by_region = np.zeros((len(REGION_NAMES), len(JOINT_NAMES)), dtype=bool)
+    allowed = np.zeros((len(REGION_NAMES), len(JOINT_NAMES)), dtype=bool)
     for r, name in enumerate(REGION_NAMES):
-        allowed_by_region[r, [J[j] for j in REGIONS[name]]] = True
-    allowed = allowed_by_region[region]
-    side = np.array([1 if n.endswith("_l") else -1 if n.endswith("_r") else 0
-                     for n in JOINT_NAMES])
-    x = positions[:, :1]
-    allowed &= ~(((side == 1) & (x < -0.01)) | ((side == -1) & (x > 0.01)))
-
-    w = np.where(allowed, (dist + 0.01) ** -4.0, 0.0)
+        allowed[r, [J[j] for j in REGIONS[name]]] = True
+    w = np.where(allowed[region], (dist + 0.01) ** -4.0, 0.0)
     w /= w.sum(axis=1, keepdims=True)
     for _ in range(smooth_iterations):
         w = 0.5 * w + 0.5 * surface.vertex_neighbour_mean(w, triangles)
-    w = np.where(allowed, w, 0.0)
+    side = np.array([1.0 if n.endswith("_l") else -1.0 if n.endswith("_r") else 0.0
+                     for n in JOINT_NAMES])
+    ramp = np.clip((positions[:, :1] * side + 0.01) / 0.02, 0.0, 1.0)   # (V, J)
+    w = np.where(side == 0.0, w, w * ramp)
     top = np.argsort(-w, axis=1, kind="stable")[:, :4]
     tw = np.take_along_axis(w, top, axis=1)
-    tw /= tw.sum(axis=1, keepdims=True)
-    return top.astype(np.uint16), tw.astype(np.float32)
+    total = tw.sum(axis=1, keepdims=True)
+    if np.any(total <= 0):
+        raise ValueError("skin_weights: a vertex lost every influence to the side fade")
+    return top.astype(np.uint16), (tw / total).astype(np.float32)
 
 
 # --------------------------------------------------------------------------- posing
