@@ -259,17 +259,21 @@ class CrowdGPU:
 
     # -- read-back ----------------------------------------------------------------------------
 
-    def _read(self, buf: moderngl.Buffer) -> np.ndarray:
-        a = np.frombuffer(buf.read(), np.float32).reshape(self.count, self.stride, 4)
+    def _read(self, buf: moderngl.Buffer, first: int, count: int | None) -> np.ndarray:
+        count = self.count - first if count is None else count
+        per = 16 * self.stride
+        raw = buf.read(size=count * per, offset=first * per)
+        a = np.frombuffer(raw, np.float32).reshape(count, self.stride, 4)
         return a[:, :self.num_vertices, :3].copy()
 
-    def positions(self) -> np.ndarray:
-        """(N, V, 3) float32 skinned positions of the last skin pass."""
-        return self._read(self.out_positions)
+    def positions(self, first: int = 0, count: int | None = None) -> np.ndarray:
+        """(n, V, 3) float32 skinned positions of people [first, first + count) (default all)
+        from the last skin pass."""
+        return self._read(self.out_positions, first, count)
 
-    def normals(self) -> np.ndarray:
-        """(N, V, 3) float32 skinned unit normals of the last skin pass."""
-        return self._read(self.out_normals)
+    def normals(self, first: int = 0, count: int | None = None) -> np.ndarray:
+        """(n, V, 3) float32 skinned unit normals, as `positions`."""
+        return self._read(self.out_normals, first, count)
 
     def palettes(self) -> np.ndarray:
         """(N, J, 4, 4) float32 palettes of the last pose pass (column-vector matrices)."""

@@ -1,0 +1,171 @@
+"""`crowd bench`: the crowd's GPU passes timed side by side with the CPU references.
+
+Per crowd size N: the time of each pass, the wall time of a whole frame (pose, skin, cull,
+draw, finish), the skin pass's vertex throughput, and in the same run the
+numpy reference skinning and a dense SMPL-style LBS in PyTorch (every vertex blends all J
+joint matrices through a dense (V, J) weight matrix, the formulation of smplx's `lbs`;
+optional — torch need not be installed) on the same template, plus the largest distance
+between the GPU's vertices and the numpy reference's.
+
+Pass times are GL timer queries (GL_TIME_ELAPSED) on a hardware driver. llvmpipe runs compute
+dispatches lazily, so its timer queries credit one pass's work to a later one; there each pass
+is timed alone between two glFinish calls instead (the `timing` field says which).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .crowdpose import Crowd, bake_clips, crowd_palette
+from .skinning import linear_blend_skin
+from .template import Template
+
+CHECK_PEOPLE = 16     # people whose GPU vertices are compared with numpy at each N
+CPU_PEOPLE = 8        # people skinned per CPU-reference timing run
+
+
+@dataclass
+class Run:
+    instances: int
+    frame_ms: float
+    pose_ms: float
+    skin_ms: float
+    cull_ms: float
+    draw_ms: float
+    skin_verts_per_s: float
+    numpy_verts_per_s: float
+    torch_lbs_verts_per_s: float | None
+    max_abs_err_m: float
+
+
+def bench_crowd(n: int, rng: np.random.Generator, spread: float) -> Crowd:
+    """n walkers in a square, at random phases and headings."""
+    side = spread * np.sqrt(n)
+    return Crowd(clip=np.zeros(n, int), phase=rng.uniform(0, 10, n),
+                 speed=rng.uniform(0.9, 1.1, n),
+                 position=np.stack([rng.uniform(-side, side, n), np.zeros(n),
+                                    rng.uniform(-side, side, n)], -1),
+                 heading=rng.uniform(-np.pi, np.pi, n))
+
+
+def numpy_throughput(template: Template, palette: np.ndarray) -> float:
+    """Vertices per second of the numpy reference LBS on palette's people."""
+    t0 = time.perf_counter()
+    linear_blend_skin(template.positions, template.normals, template.joints, template.weights,
+                      palette)
+    return palette.shape[0] * template.num_vertices / (time.perf_counter() - t0)
+
+
+def torch_throughput(template: Template, palette: np.ndarray) -> float | None:
+    """Vertices per second of a dense SMPL-style LBS in PyTorch, or None without torch."""
+    try:
+        import torch
+    except ImportError:
+        return None
+    v = template.num_vertices
+    dense = np.zeros((v, template.num_joints), np.float32)
+    np.put_along_axis(dense, template.joints.astype(np.int64), template.weights, axis=1)
+    w = torch.from_numpy(dense)
+    a = torch.from_numpy(palette.astype(np.float32))                    # (B, J, 4, 4)
+    rest = torch.from_numpy(np.concatenate([template.positions, np.ones((v, 1), np.float32)],
+                                           axis=1))                     # (V, 4)
+    with torch.no_grad():
+        def run():
+            t = torch.matmul(w, a.reshape(a.shape[0], -1, 16)).reshape(-1, v, 4, 4)
+            return torch.matmul(t, rest[None, :, :, None])[..., :3, 0]
+        run()  # warm-up: first calls allocate
+        t0 = time.perf_counter()
+        run()
+        return palette.shape[0] * v / (time.perf_counter() - t0)
+
+
+def run_bench(template: Template, sizes: list[int], size: tuple[int, int] = (640, 360),
+              frames: int = 3, seed: int = 0, log=print) -> dict:
+    """Benchmark every crowd size; returns the JSON-able report."""
+    import moderngl
+
+    from .camera import Camera, look_at, perspective
+    from .gpu import context
+    from .gpu.crowd_gpu import CrowdGPU, _frame_targets, draw_floor
+    from .gpu.offscreen import BACKGROUND
+
+    ctx = context.headless()
+    renderer = context.renderer_name(ctx)
+    lazy = "llvmpipe" in renderer or "softpipe" in renderer
+    baked = bake_clips(template, ["walk"] if "walk" in [c.name for c in template.clips]
+                       else None)
+    rng = np.random.default_rng(seed)
+    runs = []
+    for n in sizes:
+        crowd = bench_crowd(n, rng, spread=1.2)
+        gpu = CrowdGPU(template, baked, ctx=ctx)
+        gpu.set_crowd(crowd)
+        half = 1.2 * np.sqrt(n)
+        cam = Camera(look_at(np.array([0.0, half, 2.2 * half + 5]), np.zeros(3)),
+                     perspective(np.radians(45), size[0] / size[1], 0.5, 10 * half + 50),
+                     *size)
+        fbo, _ = _frame_targets(ctx, *size)
+        def draw():
+            fbo.use()
+            ctx.enable(moderngl.DEPTH_TEST)
+            fbo.clear(*BACKGROUND, 1.0, depth=1.0)
+            draw_floor(ctx, cam, np.zeros(3), 150.0)
+            gpu.draw(cam)
+
+        passes = {"pose": lambda t: gpu.pose(t), "skin": lambda t: gpu.skin(),
+                  "cull": lambda t: gpu.cull(cam), "draw": lambda t: draw()}
+        totals = {k: 0.0 for k in passes}
+        queries = {k: ctx.query(time=True) for k in passes}
+        frame_total = 0.0
+        for f in range(frames + 1):  # frame 0 warms shaders and buffers up
+            t = 0.1 + f / 30
+            ctx.finish()
+            t0 = time.perf_counter()
+            for k, run_pass in passes.items():
+                if lazy:
+                    run_pass(t)
+                else:
+                    with queries[k]:
+                        run_pass(t)
+            ctx.finish()
+            if f:
+                frame_total += time.perf_counter() - t0
+                if not lazy:
+                    for k, q in queries.items():
+                        totals[k] += q.elapsed / 1e6
+            if lazy and f:
+                for k, run_pass in passes.items():
+                    ctx.finish()
+                    t1 = time.perf_counter()
+                    run_pass(t)
+                    ctx.finish()
+                    totals[k] += (time.perf_counter() - t1) * 1000
+        m = min(n, CHECK_PEOPLE)
+        pal = crowd_palette(template, baked, crowd, 0.1 + frames / 30)
+        ref, _ = linear_blend_skin(template.positions, template.normals, template.joints,
+                                   template.weights, pal[:m])
+        err = float(np.linalg.norm(gpu.positions(0, m) - ref, axis=-1).max())
+        cpu_pal = pal[:min(n, CPU_PEOPLE)]
+        skin_ms = totals["skin"] / frames
+        run = Run(instances=n, frame_ms=frame_total / frames * 1000,
+                  pose_ms=totals["pose"] / frames, skin_ms=skin_ms,
+                  cull_ms=totals["cull"] / frames, draw_ms=totals["draw"] / frames,
+                  skin_verts_per_s=n * template.num_vertices / (skin_ms / 1000),
+                  numpy_verts_per_s=numpy_throughput(template, cpu_pal),
+                  torch_lbs_verts_per_s=torch_throughput(template, cpu_pal),
+                  max_abs_err_m=err)
+        runs.append(run)
+        gpu.release()
+        log(f"N={n}: frame {run.frame_ms:.1f} ms (pose {run.pose_ms:.2f}, skin "
+            f"{run.skin_ms:.2f}, cull {run.cull_ms:.2f}, draw {run.draw_ms:.2f} ms), skin "
+            f"{run.skin_verts_per_s / 1e6:.1f} M verts/s, numpy "
+            f"{run.numpy_verts_per_s / 1e6:.2f}, torch "
+            + (f"{run.torch_lbs_verts_per_s / 1e6:.2f}" if run.torch_lbs_verts_per_s
+               else "n/a") + f" M verts/s, max err {err * 1000:.4f} mm")
+    return {"renderer": renderer, "template_vertices": template.num_vertices,
+            "template": template.name, "size": list(size), "frames": frames,
+            "timing": "glFinish-bracketed wall clock per pass" if lazy else "GL timer queries",
+            "runs": [asdict(r) for r in runs]}
