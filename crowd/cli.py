@@ -96,6 +96,46 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sample(args: argparse.Namespace) -> int:
+    from .anthropometry import plot_population, sample_population, write_csv
+
+    pop = sample_population(args.count, sex=args.sex, source=args.source, seed=args.seed)
+    out = write_csv(args.out, pop)
+    counts = {s: int((pop.sex == s).sum()) for s in ("female", "male")}
+    print(f"wrote {out}: {args.count} people ({counts['female']} women, {counts['male']} men) "
+          f"from {args.source}, seed {args.seed}")
+    if args.plot:
+        print(f"wrote {plot_population(args.plot, pop)}")
+    return 0
+
+
+def _counts(text: str) -> list[int]:
+    try:
+        counts = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated counts, got {text!r}"
+                                         ) from None
+    if not counts or min(counts) < 1:
+        raise argparse.ArgumentTypeError(f"counts must be positive, got {text!r}")
+    return counts
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    import json
+
+    from . import gltf_io
+    from .bench import run_bench
+    from .resources import default_template_path
+
+    tpl = gltf_io.load(args.template or default_template_path("female"))
+    log = (lambda *a, **k: print(*a, file=sys.stderr, **k)) if args.json else print
+    report = run_bench(tpl, args.instances, size=args.size or (640, 360), frames=args.frames,
+                       log=log)
+    if args.json:
+        print(json.dumps(report, indent=1))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="crowd", description="Differently sized, animated people from one skinned template.")
@@ -136,6 +176,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true",
                    help='print {"template", "segments": {name: count}, "vertices"} as JSON')
     p.set_defaults(func=cmd_segment)
+    p = sub.add_parser("sample", help="sample people's target measurements from a survey")
+    p.add_argument("--count", type=int, required=True)
+    p.add_argument("--sex", choices=["female", "male", "mixed"], default="mixed")
+    p.add_argument("--source", choices=["ansur2", "table2"], default="ansur2")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="people.csv", help="CSV to write (one row per person)")
+    p.add_argument("--plot", help="PNG of the samples' histograms over the survey's")
+    p.set_defaults(func=cmd_sample)
+
+    p = sub.add_parser("bench", help="time the GPU passes beside the CPU references")
+    p.add_argument("--instances", type=_counts, default=[100, 1000, 5000],
+                   help="comma-separated crowd sizes (default 100,1000,5000)")
+    p.add_argument("--template", help="template .glb (default: the female mannequin)")
+    p.add_argument("--size", type=_size, help="framebuffer WIDTHxHEIGHT (default 640x360)")
+    p.add_argument("--frames", type=int, default=3, help="timed frames per size")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=cmd_bench)
+
     p = sub.add_parser("demo", help="the crowd in a window (offscreen frames without a "
                                     "display)")
     p.add_argument("--scene", help="scene .toml (default: the shipped plaza)")
