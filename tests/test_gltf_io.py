@@ -725,3 +725,19 @@ def test_file_normals_are_kept_and_renormalised(tmp_path):
     expect[3] = [0, 0.6, 0.8]
     assert np.allclose(t.normals, expect, atol=F32)
 
+
+
+def test_shipped_mannequins_read_back_with_pygltflib():
+    """Another reader agrees with ours on what the shipped mannequin files hold."""
+    import pygltflib
+
+    from crowd.resources import scenes_dir
+
+    for name in ("mannequin_female.glb", "mannequin_male_tpose.glb"):
+        ours = load(scenes_dir() / name)
+        g = pygltflib.GLTF2().load(str(scenes_dir() / name))
+        prim = g.meshes[0].primitives[0]
+        assert g.accessors[prim.attributes.POSITION].count == ours.num_vertices
+        assert g.accessors[prim.indices].count == ours.triangles.size
+        assert len(g.skins[0].joints) == ours.num_joints
+        assert sorted(a.name for a in g.animations) == sorted(c.name for c in ours.clips)

@@ -13,6 +13,7 @@ from helpers import cylinder_chain
 
 
 def check_picture_against_geometry(pic, cam, positions):
+    # pic: anything with .rgb (H, W, 3) and .coverage (H, W)
     """Silhouette bbox = projected vertices' bbox within 2 px; background untouched away from
     the silhouette; coverage neither empty nor the whole frame."""
     px = cam.project(positions)
@@ -61,3 +62,28 @@ def test_png_round_trip(tmp_path):
     path = write_png(tmp_path / "a" / "x.png", img)
     np.testing.assert_array_equal(read_png(path), img)
     assert [p.name for p in path.parent.iterdir()] == ["x.png"]  # no temporary left behind
+
+
+def test_default_mannequin_walking_matches_its_skinned_vertices():
+    """The picture `crowd render` makes by default (female mannequin, walk clip), checked
+    against the skinned vertices it drew."""
+    from crowd import gltf_io
+    from crowd.render import pick_clip, render_frame
+    from crowd.resources import default_template_path
+
+    tpl = gltf_io.load(default_template_path("female"))
+    assert pick_clip(tpl, None) == "walk"
+    for view in ("three_quarter", "side"):
+        frame = render_frame(tpl, "walk", 0.35, (320, 400), view)
+        check_picture_against_geometry(frame, frame.camera, frame.positions)
+
+
+def test_cli_render_writes_the_png_it_names(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "walk.png"
+    res = subprocess.run([sys.executable, "-m", "crowd.cli", "render", "--size", "200x250",
+                          "--out", str(out)], capture_output=True, text=True, check=True)
+    assert res.stdout.strip() == f"wrote {out}"
+    assert read_png(out).shape == (250, 200, 3)

@@ -46,3 +46,24 @@ def test_saved_sample_models_validate(rel, tmp_path):
     gltf_io.save(tpl, out)
     report = validate(out)
     assert report["issues"]["numErrors"] == 0, errors(report)
+
+
+@pytest.mark.parametrize("name", ["mannequin_female.glb", "mannequin_male_tpose.glb"])
+def test_shipped_mannequins_validate(name):
+    from crowd.resources import scenes_dir
+
+    report = validate(scenes_dir() / name)
+    assert report["issues"]["numErrors"] == 0, errors(report)
+
+
+def test_cli_mannequin_output_validates(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "m.glb"
+    subprocess.run([sys.executable, "-m", "crowd.cli", "mannequin", "--sex", "male", "--pose",
+                    "t", "--out", str(out)], check=True, capture_output=True, timeout=600)
+    report = validate(out)
+    assert report["issues"]["numErrors"] == 0, errors(report)
+    t = gltf_io.load(out)
+    assert t.extras["sex"] == "male" and t.extras["pose"] == "t"
