@@ -1,5 +1,5 @@
-# Quick start: `make render` (the main job) and `make test`. Both set themselves up first.
-.PHONY: setup test render lint
+# Quick start: `make demo` (the main job) and `make test`. Both set themselves up first.
+.PHONY: setup test demo render lint
 
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -9,6 +9,9 @@ setup:
 
 test: setup
 	$(PY) -m pytest -q
+
+demo: setup
+	$(VENV)/bin/crowd demo
 
 render: setup
 	$(VENV)/bin/crowd render
