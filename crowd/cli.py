@@ -85,6 +85,34 @@ def cmd_segment(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_measure(args: argparse.Namespace) -> int:
+    import json
+
+    from . import gltf_io
+    from .landmarks import analyse
+    from .rig import find_rig
+
+    tpl = gltf_io.load(args.template)
+    rig = find_rig(tpl, args.roles)
+    m = analyse(tpl, rig)
+    values = m.as_dict(m.values)
+    if args.json:
+        print(json.dumps({
+            "template": str(args.template), "units": "mm",
+            "measurements": {k: round(v, 2) for k, v in values.items()},
+            "landmarks": {lm.key: {"paper_id": lm.paper_id, "type": lm.kind,
+                                   "ansur2": lm.ansur2, "table2_ansur": lm.table2,
+                                   "definition": lm.definition} for lm in m.landmarks},
+        }, indent=2))
+        return 0
+    print(f"{tpl.name}: the 21 measurements of Kasap & Magnenat-Thalmann 2011, Table 1 (mm)")
+    print(f"{'key':<18} {'id':>2} {'type':<4} {'ANSUR II variable':<55} {'mm':>8}")
+    for lm in m.landmarks:
+        print(f"{lm.key:<18} {lm.paper_id:>2} {lm.kind:<4} {lm.ansur2 or '-':<55} "
+              f"{values[lm.key]:>8.1f}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
     from .resources import scenes_dir
@@ -176,6 +204,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true",
                    help='print {"template", "segments": {name: count}, "vertices"} as JSON')
     p.set_defaults(func=cmd_segment)
+
+    p = sub.add_parser("measure", help="the 21 body measurements of the paper's Table 1 (mm), "
+                                       "each with its ANSUR II variable")
+    p.add_argument("template", help="a skinned humanoid .glb/.gltf")
+    p.add_argument("--roles", help="TOML file mapping roles to joint names "
+                                   "(role = \"joint name\"), overriding detection")
+    p.add_argument("--json", action="store_true",
+                   help='print {"measurements": {key: mm}, "template", "units", "landmarks": '
+                        '{key: {paper_id, type, ansur2, ...}}} as JSON')
+    p.set_defaults(func=cmd_measure)
     p = sub.add_parser("sample", help="sample people's target measurements from a survey")
     p.add_argument("--count", type=int, required=True)
     p.add_argument("--sex", choices=["female", "male", "mixed"], default="mixed")

@@ -1,0 +1,492 @@
+"""Measuring bodies from slice proxies, vectorised over N bodies (paper §3.5.1, eq. 6).
+
+The analysis (`crowd.landmarks.analyse`) slices the template once and keeps every intersection
+point as the paper does (eq. 5): the cut edge (v_i, v_j) and where on it the plane crossed,
+here as the fraction r of the edge from v_i, so the point is `(1 - r) v_i + r v_j` (the paper's
+ratio |v_i - x| / |x - v_j| is r / (1 - r)). Measuring any deformed body is then interpolation
+on those proxies, never a new slice: `Measurer.measure` gathers the few thousand proxy vertices
+of N bodies, interpolates, and reduces each landmark to millimetres.
+
+Every proxy is a fixed linear combination of template vertices, so a body that is moved,
+rotated or scaled measures exactly as its template does, or exactly scaled:
+
+- *edge points* (i, j, r), the paper's proxies; a single vertex is (i, i, 0);
+- *cut points* (a, b, s): the point at fraction s between edge points a and b, where a second
+  plane cuts an open curve between two of its points (the ends of the crotch and back curves);
+- *joint anchors*: affine combinations (weights summing to 1) of the vertices around a joint
+  that reproduce its bind-pose position exactly. Lengths between joints and each body's axes
+  (up: feet to head; left: across the hips and shoulders, as `crowd.rig` finds them) come from
+  anchors, so measuring needs vertex positions only, never a skeleton.
+
+Girths are what a tape measures: the perimeter of the convex hull of the slice points in the
+slice's plane (`convex_hull_perimeter`); the plain polygon perimeter (eq. 6) is available with
+`girth="polygon"`. A deformed body's slice plane is the one through its interpolated points with
+Newell's normal (the loop's area-weighted normal; for a loop around a limb it is the limb's
+axis), so the plane moves and tilts with the body and needs no skeleton.
+
+Arrays are laid out coordinate-major internally ((3, N, P): one contiguous (N, P) plane per
+coordinate), which keeps every step a plain array operation over N bodies at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import CrowdError
+
+MM_PER_M = 1000.0  # templates are in metres (glTF), measurements in millimetres (ANSUR)
+GIRTH_MODES = ("hull", "polygon")
+# A turn at a hull vertex counts as straight below this many float ulps of the slice's squared
+# size: collinear points may stay on a hull edge (they do not change its length) and rounding
+# never removes a true vertex; at float32 that is 1e-5 of the size across, 4 µm on a 40 cm
+# slice, and moves a perimeter by far less (second order).
+HULL_TURN_ULPS = 64
+# Bodies are measured in chunks of about this many (body, proxy point) pairs, bounding the
+# temporaries to a few hundred MB.
+CHUNK_POINTS = 1_000_000
+
+
+class MeasureError(CrowdError, ValueError):
+    """Positions that cannot be measured with a template's proxies (wrong shape or size)."""
+
+
+# --- convex hulls of many polygons at once -------------------------------------------------
+
+def _turn_eps(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(B,) the smallest turn (cross product) counted as a turn, per row of (B, K) x, y."""
+    size = np.maximum(np.ptp(x, axis=1), np.ptp(y, axis=1))
+    return HULL_TURN_ULPS * np.finfo(x.dtype).eps * size * size
+
+
+def _graham(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Graham's scan on every row at once.
+
+    x, y : (B, K) float, each row sorted counter-clockwise about a point inside its hull.
+    Returns (perimeter (B,), stack (B, K + 1) int64 columns of the hull vertices in order, top
+    (B,) int64): stack[b, :top[b]] is row b's hull, stack[b, top[b]] its first vertex again.
+
+    Each row starts at its lexicographically greatest point (a hull vertex) and pushes the
+    others in order, first popping every stack top that would not make a left turn. The
+    Python loop runs over the K columns and the pops; each step is vectorised over the rows that
+    still pop.
+    """
+    b, k = x.shape
+    start = np.lexsort((y, x), axis=-1)[:, -1]
+    cols = (np.arange(k)[None] + start[:, None]) % k
+    x = np.take_along_axis(x, cols, axis=1)                       # column 0 is the start
+    y = np.take_along_axis(y, cols, axis=1)
+    eps = _turn_eps(x, y)
+    stack = np.zeros((b, k + 1), dtype=np.int64)
+    top = np.zeros(b, dtype=np.int64)
+    everyone = np.arange(b)
+    for j in [*range(1, k), 0]:                                   # 0 again closes the loop
+        xj, yj = x[:, j], y[:, j]
+        rows = everyone[top >= 1]
+        while rows.size:
+            t = top[rows]
+            s1, s0 = stack[rows, t], stack[rows, t - 1]
+            ax, ay, bx, by = x[rows, s0], y[rows, s0], x[rows, s1], y[rows, s1]
+            ux, uy, vx, vy = bx - ax, by - ay, xj[rows] - bx, yj[rows] - by
+            turn = ux * vy - uy * vx
+            # Pop a right turn, or a point in line that lies between its neighbours (or on
+            # one); never the far end of a straight run the scan turns back along.
+            pop = (turn < -eps[rows]) | ((turn <= eps[rows]) & (ux * vx + uy * vy >= 0))
+            rows = rows[pop]
+            top[rows] -= 1
+            rows = rows[top[rows] >= 1]
+        top += 1
+        stack[everyone, top] = j
+    sx, sy = np.take_along_axis(x, stack, axis=1), np.take_along_axis(y, stack, axis=1)
+    dx, dy = np.diff(sx, axis=1), np.diff(sy, axis=1)
+    live = np.arange(k)[None] < top[:, None]
+    perimeter = np.where(live, np.sqrt(dx * dx + dy * dy), 0.0).sum(axis=1)
+    return perimeter, np.take_along_axis(cols, stack, axis=1), top
+
+
+def _hull_from_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Try a reference row's hull vertices as every row's hull.
+
+    x, y : (B, K) float in the reference's cyclic order; hint : (K,) bool, at least 3 set.
+    Returns (perimeter (B,), ok (B,) bool). Where ok, the hinted points form a convex polygon Q
+    that winds once counter-clockwise round the row's centroid c, and every other point lies in
+    the triangle (c, a, b) of the edge a -> b of Q it sits between in the cyclic order. Those
+    triangles tile Q, so Q holds every point and is the hull.
+    """
+    hv = np.nonzero(hint)[0]
+    rest = np.nonzero(~hint)[0]
+    eps = _turn_eps(x, y)[:, None]
+    cx, cy = x.mean(axis=1, keepdims=True), y.mean(axis=1, keepdims=True)
+    ax, ay = x[:, hv] - cx, y[:, hv] - cy                         # (B, H) vertices about c
+    bx, by = np.roll(ax, -1, axis=1), np.roll(ay, -1, axis=1)     # each edge's far end
+    ex, ey = bx - ax, by - ay
+    turn = ex * np.roll(ey, -1, axis=1) - ey * np.roll(ex, -1, axis=1)
+    ea = ex * ay - ey * ax                                        # e x a: c is left of a -> b
+    ok = (turn >= -eps).all(axis=1) & (ea <= eps).all(axis=1)     # iff e x (c - a) >= 0
+    # ... and once round c: all turns left with c inside also holds for a pentagram.
+    ok &= np.abs(np.arctan2(ax * by - ay * bx, ax * bx + ay * by).sum(axis=1)
+                 - 2.0 * np.pi) < np.pi
+    if rest.size:
+        # The Q edge each other point sits after (points before the first vertex: the last).
+        edge = (np.searchsorted(hv, rest) - 1) % hv.size
+        px, py = x[:, rest] - cx, y[:, rest] - cy                 # (B, K - H)
+        ax, ay, bx, by, ea = (v[:, edge] for v in (ax, ay, bx, by, ea))
+        inside = ax * py - ay * px >= -eps                        # left of c -> a
+        inside &= px * by - py * bx >= -eps                       # left of b -> c
+        inside &= (bx - ax) * py - (by - ay) * px - ea >= -eps    # left of a -> b
+        ok &= inside.all(axis=1)
+    return np.sqrt(ex * ex + ey * ey).sum(axis=1), ok
+
+
+def hull_perimeter_xy(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """`convex_hull_perimeter` on coordinate planes: x, y (B, K) float -> (perimeter (B,),
+    on_hull (B, K) bool), in the dtype of x."""
+    b, k = x.shape
+    perimeter = np.zeros(b, dtype=x.dtype)
+    on_hull = np.zeros((b, k), dtype=bool)
+    todo = np.ones(b, dtype=bool)
+    if hint is not None and int(np.count_nonzero(hint)) >= 3:
+        per, ok = _hull_from_hint(x, y, hint)
+        perimeter[ok] = per[ok]
+        on_hull[ok] = hint
+        todo = ~ok
+    if todo.any():
+        # In float64 whatever the input: the scan's decisions cascade, and a float32 rounding
+        # that flips one (a near-straight turn in a thin slice) would cost more than a bit.
+        sx, sy = x[todo].astype(np.float64), y[todo].astype(np.float64)
+        dx, dy = sx - sx.mean(axis=1, keepdims=True), sy - sy.mean(axis=1, keepdims=True)
+        # By angle about the centroid; at equal angles nearest first.
+        order = np.lexsort((dx * dx + dy * dy, np.arctan2(dy, dx)), axis=-1)
+        per, stack, top = _graham(np.take_along_axis(sx, order, axis=1),
+                                  np.take_along_axis(sy, order, axis=1))
+        perimeter[todo] = per
+        r, i = np.nonzero(np.arange(k + 1)[None] < top[:, None])  # live stack entries
+        flags = np.zeros((sx.shape[0], k), dtype=bool)
+        flags[r, order[r, stack[r, i]]] = True
+        on_hull[todo] = flags
+    return perimeter, on_hull
+
+
+def convex_hull_perimeter(points: np.ndarray, hint: np.ndarray | None = None
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Perimeter of the convex hull of each row of 2-D points, all rows at once.
+
+    points : (B, K, 2) float, K >= 1, any order; duplicates and collinear points allowed.
+    hint : optional (K,) bool, the hull vertices of a reference row whose points are in the same
+        counter-clockwise cyclic order (the template's slice loop, of which `points` are deformed
+        copies). Rows whose hull those vertices provably are (`_hull_from_hint`) take a few array
+        operations; the others, and all rows without a hint, go through Graham's scan (sorting by
+        angle about the centroid, which lies inside the hull), so the result never depends on the
+        hint, only the time does.
+    Returns (perimeter (B,), on_hull (B, K) bool: the hull's vertices; a point on a hull edge may
+        or may not be flagged, which does not change the perimeter). float64 unless points are
+        float32.
+    """
+    p = np.asarray(points)
+    if p.ndim != 3 or p.shape[2] != 2 or p.shape[1] < 1:
+        raise ValueError(f"points must be (B, K, 2) with K >= 1, got {p.shape}")
+    dtype = np.float32 if p.dtype == np.float32 else np.float64
+    if hint is not None:
+        hint = np.asarray(hint, dtype=bool)
+        if hint.shape != (p.shape[1],):
+            raise ValueError(f"hint must be ({p.shape[1]},) bool, got {hint.shape}")
+    return hull_perimeter_xy(np.ascontiguousarray(p[..., 0], dtype=dtype),
+                             np.ascontiguousarray(p[..., 1], dtype=dtype), hint)
+
+
+def plane_coordinates(loops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(3, B, K) closed loops, coordinate-major -> x, y (B, K): each loop in the plane through
+    its centroid with its Newell normal n (the sum over the loop of p_k x p_k+1, i.e. twice its
+    area vector), on axes u (towards the loop's first point) and v = n x u, so the loop runs
+    counter-clockwise."""
+    c = loops.mean(axis=2)                                        # (3, B)
+    q0, q1, q2 = (loops[d] - c[d][:, None] for d in range(3))     # about the centroid
+
+    def cross_sum(a: np.ndarray, b: np.ndarray) -> np.ndarray:   # sum_k a_k b_k+1 - b_k a_k+1
+        return (np.einsum("bk,bk->b", a[:, :-1], b[:, 1:]) - np.einsum("bk,bk->b", b[:, :-1],
+                                                                        a[:, 1:])
+                + a[:, -1] * b[:, 0] - b[:, -1] * a[:, 0])
+
+    n = np.stack([cross_sum(q1, q2), cross_sum(q2, q0), cross_sum(q0, q1)])
+    n /= np.maximum(np.sqrt((n * n).sum(axis=0)), np.finfo(n.dtype).tiny)
+    u = np.stack([q0[:, 0], q1[:, 0], q2[:, 0]])
+    u -= (u * n).sum(axis=0) * n
+    u /= np.maximum(np.sqrt((u * u).sum(axis=0)), np.finfo(u.dtype).tiny)
+    v = np.cross(n, u, axis=0)
+    x = q0 * u[0][:, None] + q1 * u[1][:, None] + q2 * u[2][:, None]
+    y = q0 * v[0][:, None] + q1 * v[1][:, None] + q2 * v[2][:, None]
+    return x, y
+
+
+def loop_girth(loops: np.ndarray, hint: np.ndarray | None = None, girth: str = "hull"
+               ) -> np.ndarray:
+    """Girth of closed slice loops in their own planes (Newell's), what `Measurer` reports.
+
+    loops : (B, K, 3) float, each row an ordered closed loop (a slice's points on one body).
+    hint : optional (K,) bool hull vertices of the template's loop (`convex_hull_perimeter`).
+    girth : 'hull' (a tape: convex hull perimeter) or 'polygon' (the loop's own perimeter).
+    Returns (B,) perimeters, in the units of `loops`, float32 for float32 input else float64.
+    """
+    p = np.asarray(loops)
+    if p.ndim != 3 or p.shape[2] != 3 or p.shape[1] < 3:
+        raise ValueError(f"loops must be (B, K, 3) with K >= 3, got {p.shape}")
+    dtype = np.float32 if p.dtype == np.float32 else np.float64
+    return _loop_girth(np.ascontiguousarray(np.moveaxis(p, 2, 0), dtype=dtype), hint, girth)
+
+
+def _loop_girth(q: np.ndarray, hint: np.ndarray | None, girth: str) -> np.ndarray:
+    """`loop_girth` on coordinate-major loops (3, B, K)."""
+    x, y = plane_coordinates(q)
+    if girth == "hull":
+        return hull_perimeter_xy(x, y, hint)[0]
+    if girth != "polygon":
+        raise MeasureError(f"girth must be one of {GIRTH_MODES}, got {girth!r}")
+    dx, dy = np.roll(x, -1, axis=1) - x, np.roll(y, -1, axis=1) - y
+    return np.sqrt(dx * dx + dy * dy).sum(axis=1)
+
+
+# --- the landmarks' measuring programs ---------------------------------------------------
+
+@dataclass(frozen=True)
+class Landmark:
+    """One measurement of the paper's Table 1.
+
+    key : stable snake_case name (`waist_girth`).
+    paper_id : its row in Table 1 (1..21; the paper uses the body's right side).
+    kind : Table 1's type: 'G' girth, 'OG' open girth, 'L' length.
+    ansur2 : the ANSUR II variable it corresponds to, or a difference of two
+        ('crotchlengthomphalion - crotchlengthposterioromphalion'); None where ANSUR II has no
+        counterpart.
+    table2 : the ANSUR (1988) measurement number Table 2 gives, as printed ('119-73').
+    definition : how it is measured here, in one line.
+    """
+
+    key: str
+    paper_id: int
+    kind: str
+    ansur2: str | None
+    table2: str
+    definition: str
+
+    def ansur2_variables(self) -> tuple[str, ...]:
+        """The ANSUR II column names `ansur2` uses (none, one, or two for a difference)."""
+        if self.ansur2 is None:
+            return ()
+        return tuple(part.strip() for part in self.ansur2.split(" - "))
+
+
+@dataclass(frozen=True)
+class Level:
+    """A height on the body: proxy points reduced by 'max' | 'min' | 'mean' along the body's
+    up axis, or one joint anchor ('anchor' with `anchor` its row)."""
+
+    reduce: str
+    points: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    anchor: int = -1
+
+
+@dataclass(frozen=True)
+class Girth:
+    """A closed slice loop: points (K,) int64 proxy points in loop order (counter-clockwise
+    about the plane normal), hint (K,) bool its hull vertices on the template."""
+
+    points: np.ndarray
+    hint: np.ndarray
+
+
+@dataclass(frozen=True)
+class Curve:
+    """An open slice curve: points (K,) int64 in order. part: 'whole', 'to_lowest' (from the
+    first point to the lowest along up) or 'from_lowest' (from the lowest to the last)."""
+
+    points: np.ndarray
+    part: str = "whole"
+
+
+@dataclass(frozen=True)
+class Height:
+    """Vertical distance `top` - `bottom` along the body's up axis."""
+
+    top: Level
+    bottom: Level
+
+
+@dataclass(frozen=True)
+class Distance:
+    """Straight distance between two joint anchors (rows a, b)."""
+
+    a: int
+    b: int
+
+
+@dataclass(frozen=True)
+class Breadth:
+    """Extent of proxy points (K,) int64 along the body's left axis."""
+
+    points: np.ndarray
+
+
+Program = Girth | Curve | Height | Distance | Breadth
+
+
+@dataclass
+class Measurer:
+    """The landmarks of one template as proxies; measures any number of deformed copies.
+
+    Built once per template by `crowd.landmarks.analyse`. Arrays index the template's vertices
+    only through `vertices`; everything else indexes into it or into the proxy points.
+
+    template : the template's name, for messages.
+    num_vertices : V of the template.
+    landmarks : the 21 Landmark records, in `keys` order (Table 1 order).
+    programs : one measuring program per landmark.
+    vertices : (U,) int64 template vertices the proxies read (sorted).
+    edge_ij : (E, 2) int64 the two ends of each edge point, as rows into `vertices`.
+    edge_r : (E,) float64 fraction along the edge from its first end.
+    cut_ab : (C, 2) int64 the two edge points each cut point lies between.
+    cut_s : (C,) float64 fraction from the first. Proxy point p < E is edge point p, p >= E is
+        cut point p - E.
+    anchor_index : (A, M) int64 rows into `vertices`; anchor_weight : (A, M) float64, each row
+        summing to 1 (zero-padded).
+    anchor_names : A joint roles ('head', 'foot_l', ...).
+    values : (21,) float64 the template's own measurements, mm.
+    """
+
+    template: str
+    num_vertices: int
+    landmarks: tuple[Landmark, ...]
+    programs: tuple[Program, ...]
+    vertices: np.ndarray
+    edge_ij: np.ndarray
+    edge_r: np.ndarray
+    cut_ab: np.ndarray
+    cut_s: np.ndarray
+    anchor_index: np.ndarray
+    anchor_weight: np.ndarray
+    anchor_names: tuple[str, ...]
+    values: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        return tuple(lm.key for lm in self.landmarks)
+
+    def anchor(self, role: str) -> int:
+        return self.anchor_names.index(role)
+
+    def as_dict(self, values: np.ndarray) -> dict[str, float]:
+        """(21,) values (one body) -> {key: mm}."""
+        v = np.asarray(values, dtype=np.float64).reshape(-1)
+        if v.shape[0] != len(self.landmarks):
+            raise MeasureError(f"{self.template}: {v.shape[0]} values for "
+                               f"{len(self.landmarks)} landmarks")
+        return {k: float(x) for k, x in zip(self.keys, v, strict=True)}
+
+    def measure(self, positions: np.ndarray, girth: str = "hull") -> np.ndarray:
+        """Measure bodies that are deformed copies of the template (same vertex order).
+
+        positions : (N, V, 3) or (V, 3) float32/float64, metres, in the template's vertex order.
+        girth : 'hull' (what a tape measures) or 'polygon' (the slice's plain perimeter, eq. 6).
+        Returns (N, 21) float64 millimetres in `keys` order ((21,) for one (V, 3) body).
+        Computed in the input's precision (float32: about 1e-7 relative).
+        """
+        p = np.asarray(positions)
+        one = p.ndim == 2
+        if one:
+            p = p[None]
+        if p.ndim != 3 or p.shape[1:] != (self.num_vertices, 3):
+            raise MeasureError(f"{self.template}: positions are {p.shape}, expected "
+                               f"(N, {self.num_vertices}, 3) or ({self.num_vertices}, 3)")
+        out = self.measure_proxies(p[:, self.vertices], girth=girth)
+        return out[0] if one else out
+
+    def measure_proxies(self, proxy_positions: np.ndarray, girth: str = "hull") -> np.ndarray:
+        """`measure` on the proxy vertices alone: (N, U, 3) positions of `vertices` -> (N, 21)
+        mm. What a fitting loop deforms and measures instead of whole bodies."""
+        x = np.asarray(proxy_positions)
+        if x.ndim != 3 or x.shape[1:] != (self.vertices.shape[0], 3):
+            raise MeasureError(f"{self.template}: proxy positions are {x.shape}, expected "
+                               f"(N, {self.vertices.shape[0]}, 3) (positions[:, vertices])")
+        if girth not in GIRTH_MODES:
+            raise MeasureError(f"girth must be one of {GIRTH_MODES}, got {girth!r}")
+        dtype = np.float32 if x.dtype == np.float32 else np.float64
+        n = x.shape[0]
+        out = np.zeros((n, len(self.programs)))
+        step = max(1, CHUNK_POINTS // max(1, self.vertices.shape[0] + self.edge_r.shape[0]))
+        for lo in range(0, n, step):
+            xs = np.ascontiguousarray(np.moveaxis(x[lo:lo + step], 2, 0), dtype=dtype)
+            out[lo:lo + step] = self._measure_chunk(xs, girth)
+        return out
+
+    # -- evaluation on one chunk, coordinate-major (3, n, ...) --------------------------------
+
+    def _points(self, xs: np.ndarray) -> np.ndarray:
+        """(3, n, U) proxy vertices -> (3, n, P) proxy points (edge points, then cut points)."""
+        r = self.edge_r.astype(xs.dtype)
+        e = np.take(xs, self.edge_ij[:, 0], axis=2)                  # (3, n, E)
+        e += r * (np.take(xs, self.edge_ij[:, 1], axis=2) - e)
+        s = self.cut_s.astype(xs.dtype)
+        c = np.take(e, self.cut_ab[:, 0], axis=2)
+        c += s * (np.take(e, self.cut_ab[:, 1], axis=2) - c)
+        return np.concatenate([e, c], axis=2)
+
+    def _anchors(self, xs: np.ndarray) -> np.ndarray:
+        """(3, n, U) -> (3, n, A) joint anchors: sum_m w[a, m] x[index[a, m]]."""
+        w = self.anchor_weight.astype(xs.dtype)
+        return np.einsum("dnam,am->dna", xs[:, :, self.anchor_index], w)
+
+    @staticmethod
+    def _cols(a: np.ndarray, ids: np.ndarray) -> np.ndarray:
+        """a[..., ids]: a view when ids are consecutive (a slice loop's points are), else a
+        copy."""
+        if ids.size and ids[-1] - ids[0] == ids.size - 1 and (np.diff(ids) == 1).all():
+            return a[..., ids[0]:ids[-1] + 1]
+        return np.take(a, ids, axis=-1)
+
+    def _measure_chunk(self, xs: np.ndarray, girth: str) -> np.ndarray:
+        pts = self._points(xs)
+        anc = self._anchors(xs)
+        up = anc[:, :, self.anchor("head")] - 0.5 * (anc[:, :, self.anchor("foot_l")]
+                                                     + anc[:, :, self.anchor("foot_r")])
+        up /= np.sqrt((up * up).sum(axis=0))
+        lat = (anc[:, :, self.anchor("thigh_l")] - anc[:, :, self.anchor("thigh_r")]
+               + anc[:, :, self.anchor("upper_arm_l")] - anc[:, :, self.anchor("upper_arm_r")])
+        lat -= (lat * up).sum(axis=0) * up
+        left = lat / np.sqrt((lat * lat).sum(axis=0))                 # (3, n)
+        height = np.einsum("dnp,dn->np", pts, up)                     # (n, P) along up
+        out = np.zeros((xs.shape[1], len(self.programs)))
+        for k, prog in enumerate(self.programs):
+            out[:, k] = self._run(prog, pts, anc, height, up, left, girth)
+        return out * MM_PER_M
+
+    def _level(self, lv: Level, anc: np.ndarray, height: np.ndarray,
+               up: np.ndarray) -> np.ndarray:
+        if lv.reduce == "anchor":
+            return (anc[:, :, lv.anchor] * up).sum(axis=0)
+        h = self._cols(height, lv.points)
+        return {"max": h.max, "min": h.min, "mean": h.mean}[lv.reduce](axis=1)
+
+    def _run(self, prog: Program, pts: np.ndarray, anc: np.ndarray, height: np.ndarray,
+             up: np.ndarray, left: np.ndarray, girth: str) -> np.ndarray:
+        if isinstance(prog, Girth):
+            return _loop_girth(self._cols(pts, prog.points), prog.hint, girth)
+        if isinstance(prog, Curve):
+            d = np.diff(self._cols(pts, prog.points), axis=2)
+            seg = np.sqrt((d * d).sum(axis=0))                         # (n, K - 1)
+            if prog.part == "whole":
+                return seg.sum(axis=1)
+            low = np.argmin(self._cols(height, prog.points), axis=1)  # (n,) crotch point
+            before = np.arange(seg.shape[1])[None] < low[:, None]
+            return np.where(before == (prog.part == "to_lowest"), seg, 0.0).sum(axis=1)
+        if isinstance(prog, Height):
+            return (self._level(prog.top, anc, height, up)
+                    - self._level(prog.bottom, anc, height, up))
+        if isinstance(prog, Distance):
+            d = anc[:, :, prog.a] - anc[:, :, prog.b]
+            return np.sqrt((d * d).sum(axis=0))
+        if isinstance(prog, Breadth):
+            s = np.einsum("dnk,dn->nk", self._cols(pts, prog.points), left)
+            return s.max(axis=1) - s.min(axis=1)
+        raise TypeError(f"unknown measuring program {type(prog).__name__}")

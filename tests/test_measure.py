@@ -1,0 +1,463 @@
+"""Landmarks and measurement: analytic shapes first, then an independent slicer, then bodies.
+
+Tolerances are in physical units or stated relative to the quantity: a girth to 0.5 % of 2 pi r
+on a polygonal tube (the polygon's own shortfall is 0.04 % at 64 sides), a mannequin girth to
+1 mm of trimesh's section, a similarity transform to 1e-6 relative (float64 all through).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import cylinder_chain
+from scipy.spatial import ConvexHull
+
+from crowd import gltf_io, landmarks
+from crowd.cli import main
+from crowd.landmarks import KEYS, LANDMARKS, LandmarkError, analyse, section
+from crowd.measure import MeasureError, convex_hull_perimeter, loop_girth
+from crowd.template import Template
+from crowd.transforms import quat_from_axis_angle, quat_to_matrix
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
+ANSUR = SHARED / "data" / "ansur2"
+SCENES = ROOT / "scenes"
+MAKEHUMAN = SHARED / "models" / "makehuman"
+KHRONOS = SHARED / "models" / "khronos"
+
+
+def _need(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(f"{path} not present (tests need ../shared or the generated mannequins)")
+    return path
+
+
+def _load(path: Path) -> Template:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the Khronos samples' weights are renormalised
+        return gltf_io.load(_need(path))
+
+
+_CACHE: dict[Path, tuple[Template, landmarks.Measurer]] = {}
+
+
+def _analysed(path: Path) -> tuple[Template, landmarks.Measurer]:
+    if path not in _CACHE:
+        t = _load(path)
+        _CACHE[path] = (t, analyse(t))
+    return _CACHE[path]
+
+
+def _rotation(axis, deg: float) -> np.ndarray:
+    return quat_to_matrix(quat_from_axis_angle(np.asarray(axis, float), np.radians(deg)))
+
+
+def _transformed(t: Template, scale: float = 1.0, rot: np.ndarray | None = None,
+                 shift=(0.0, 0.0, 0.0)) -> Template:
+    """The template with its bind pose moved by x -> scale * rot @ x + shift (mesh and
+    joints alike: the inverse bind matrices follow)."""
+    m = np.eye(4)
+    m[:3, :3] = scale * (np.eye(3) if rot is None else rot)
+    m[:3, 3] = shift
+    p = t.positions.astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    ibm = t.inverse_bind.astype(np.float64) @ np.linalg.inv(m)
+    return Template(positions=p.astype(np.float32), normals=t.normals, triangles=t.triangles,
+                    joints=t.joints, weights=t.weights, node_names=t.node_names,
+                    node_parents=t.node_parents, node_translations=t.node_translations,
+                    node_rotations=t.node_rotations, node_scales=t.node_scales,
+                    skin_joints=t.skin_joints, inverse_bind=ibm.astype(np.float32),
+                    clips=t.clips, name=t.name + "_moved")
+
+
+# --- convex hulls ------------------------------------------------------------------------------
+
+def _scipy_perimeter(p: np.ndarray) -> float:
+    try:
+        return float(ConvexHull(p).area)  # in 2-D, qhull's "area" is the perimeter
+    except Exception:  # all points collinear: the hull is a doubled segment
+        q = p - p.mean(axis=0)
+        s = q @ np.linalg.svd(q)[2][0]
+        return 2.0 * float(s.max() - s.min())
+
+
+def _point_sets(rng, b: int, k: int, kind: str) -> np.ndarray:
+    if kind == "gauss":
+        return rng.normal(size=(b, k, 2))
+    if kind == "star":  # star-shaped rings with deep dents, in loop order (body-slice-like)
+        a = np.sort(rng.uniform(0, 2 * np.pi, (b, k)), axis=1)
+        r = rng.uniform(0.2, 1.0, (b, k))
+        return np.stack([r * np.cos(a), r * np.sin(a)], -1) + rng.normal(size=(b, 1, 2))
+    if kind == "thin":  # nearly collinear, with repeated points
+        p = rng.normal(size=(b, k, 2)) * [1.0, 1e-3]
+        p[:, ::3] = p[:, :1]
+        return p
+    return rng.integers(0, 4, size=(b, k, 2)).astype(float)  # grid: ties everywhere
+
+
+@pytest.mark.parametrize("kind", ["gauss", "star", "thin", "grid"])
+def test_hull_perimeter_matches_scipy(kind):
+    rng = np.random.default_rng(7)
+    for k in (3, 4, 7, 30, 97):
+        p = _point_sets(rng, 16, k, kind)
+        ref = np.array([_scipy_perimeter(q) for q in p])
+        try:
+            hint = np.zeros(k, bool)
+            hint[ConvexHull(p[0]).vertices] = True  # row 0's hull, a wrong guess for the others
+        except Exception:
+            hint = None
+        for h in (None, hint):
+            per, on = convex_hull_perimeter(p, hint=h)
+            np.testing.assert_allclose(per, ref, rtol=1e-12, atol=1e-12)
+            for q, flags in zip(p, on, strict=True):  # every true hull vertex is flagged
+                if kind != "thin" and kind != "grid":
+                    kept = {tuple(x) for x in q[flags]}
+                    assert {tuple(x) for x in q[ConvexHull(q).vertices]} <= kept
+            per32, _ = convex_hull_perimeter(p.astype(np.float32), hint=h)
+            assert per32.dtype == np.float32
+            np.testing.assert_allclose(per32, ref, rtol=2e-5, atol=1e-6)
+
+
+def test_hull_hint_shortcut_is_exact_on_deformed_copies():
+    """Deformed copies of a non-convex loop (the fast path's case) and a scrambled copy (which
+    must fall back) both give scipy's perimeter."""
+    rng = np.random.default_rng(3)
+    a = np.linspace(0, 2 * np.pi, 80, endpoint=False)
+    r = 1.0 + 0.3 * np.sin(5 * a)                          # a five-lobed, dented ring
+    ring = np.stack([r * np.cos(a), r * np.sin(a)], -1)
+    hint = np.zeros(80, bool)
+    hint[ConvexHull(ring).vertices] = True
+    copies = ring[None] * rng.uniform(0.8, 1.2, (50, 1, 2)) + rng.normal(0, 0.02, (50, 80, 2))
+    copies[-1] = copies[-1][rng.permutation(80)]
+    per, _ = convex_hull_perimeter(copies, hint=hint)
+    np.testing.assert_allclose(per, [_scipy_perimeter(q) for q in copies], rtol=1e-12)
+
+
+def test_hull_rejects_bad_shapes():
+    with pytest.raises(ValueError, match=r"\(B, K, 2\)"):
+        convex_hull_perimeter(np.zeros((4, 3)))
+    with pytest.raises(ValueError, match="hint"):
+        convex_hull_perimeter(np.zeros((2, 5, 2)), hint=np.ones(4, bool))
+
+
+# --- slicing: a skinned tube, analytically ------------------------------------------------------
+
+R, SIDES = 0.1, 64
+POLYGON = 2 * SIDES * R * np.sin(np.pi / SIDES)  # a regular 64-gon: 0.04 % short of 2 pi r
+
+
+def _tube_loop(t: Template, origin, normal):
+    chains = section(t.positions, t.triangles, origin, normal)
+    assert len(chains) == 1 and chains[0].closed
+    return chains[0]
+
+
+def test_section_of_a_tube_is_one_ordered_ring():
+    """Each quad of the tube is two triangles, so a cross-section cuts its two upright edges
+    and its diagonal: 2 x SIDES points, in order round the axis, on the 64-gon."""
+    t = cylinder_chain(radius=R, lengths=(0.5, 0.5), rings_per_bone=8, sides=SIDES)
+    c = _tube_loop(t, [0, 0.3, 0], [0, 1, 0])
+    assert c.i.shape == (2 * SIDES,) and c.faces.shape == (2 * SIDES,) and (c.faces >= 0).all()
+    pts = c.points(t.positions)
+    np.testing.assert_allclose(pts[:, 1], 0.3, atol=1e-7)
+    radius = np.hypot(pts[:, 0], pts[:, 2])
+    assert (radius <= R + 1e-7).all() and (radius >= R * np.cos(np.pi / SIDES) - 1e-7).all()
+    turn = np.diff(np.unwrap(np.arctan2(pts[:, 2], pts[:, 0])))
+    assert (np.sign(turn) == np.sign(turn[0])).all()             # one way round, once
+    assert abs(turn.sum()) == pytest.approx(2 * np.pi * (2 * SIDES - 1) / (2 * SIDES), rel=0.02)
+    # (i, j, t) reproduce the points: t is the fraction of the edge from i
+    p = t.positions.astype(np.float64)
+    np.testing.assert_allclose((1 - c.t)[:, None] * p[c.i] + c.t[:, None] * p[c.j], pts)
+
+
+def test_tube_girth_is_2_pi_r():
+    t = cylinder_chain(radius=R, lengths=(0.5, 0.5), rings_per_bone=8, sides=SIDES)
+    pts = _tube_loop(t, [0, 0.3, 0], [0, 1, 0]).points(t.positions)
+    for mode in ("hull", "polygon"):
+        g = loop_girth(pts[None], girth=mode)[0]
+        assert abs(g / (2 * np.pi * R) - 1) < 0.005
+        assert g == pytest.approx(POLYGON, rel=1e-6)
+
+
+def test_tilted_tube_and_tilted_plane():
+    """A tube rotated by an odd angle about an odd axis, sliced across its axis, keeps 2 pi r;
+    a plane tilted 23.9 degrees from the cross-section cuts the ellipse of semi-axes r and
+    r / cos 23.9 degrees (Ramanujan's perimeter)."""
+    t = cylinder_chain(radius=R, lengths=(0.5, 0.5), rings_per_bone=8, sides=SIDES)
+    rot = _rotation([0.3, 0.5, 0.8], 37.7)
+    moved = _transformed(t, rot=rot, shift=(0.4, -1.3, 2.2))
+    axis = rot @ [0.0, 1.0, 0.0]
+    origin = rot @ [0.0, 0.62, 0.0] + [0.4, -1.3, 2.2]
+    pts = _tube_loop(moved, origin, axis).points(moved.positions)
+    assert abs(loop_girth(pts[None])[0] / (2 * np.pi * R) - 1) < 0.005
+    tilt = np.radians(23.9)
+    normal = rot @ [np.sin(tilt), np.cos(tilt), 0.0]
+    pts = _tube_loop(moved, origin, normal).points(moved.positions)
+    a, b = R / np.cos(tilt), R
+    h = ((a - b) / (a + b)) ** 2
+    ellipse = np.pi * (a + b) * (1 + 3 * h / (10 + np.sqrt(4 - 3 * h)))
+    assert abs(loop_girth(pts[None])[0] / ellipse - 1) < 0.005
+
+
+def test_tube_girth_follows_the_skinned_body():
+    """Proxies found once on the bind pose measure the posed tube (the 'bend' clip turns the
+    upper bone 90 degrees): the slice plane moves with the body."""
+    from crowd.skinning import pose_template
+
+    t = cylinder_chain(radius=R, lengths=(0.5, 0.5), rings_per_bone=8, sides=SIDES)
+    c = _tube_loop(t, [0, 0.8, 0], [0, 1, 0])            # in the upper bone, rigidly moved
+    posed = pose_template(t, "bend", np.array([0.0, 0.7, 1.3, 1.9])).positions  # (4, V, 3)
+    pts = np.stack([c.points(p) for p in posed])
+    np.testing.assert_allclose(loop_girth(pts), POLYGON, rtol=1e-6)
+    assert not np.allclose(pts[-1], pts[0], atol=0.05)   # it did move
+
+
+# --- the 21 landmarks -----------------------------------------------------------------------------
+
+def test_landmark_table():
+    assert len(LANDMARKS) == 21 and KEYS == tuple(lm.key for lm in LANDMARKS)
+    assert [lm.paper_id for lm in LANDMARKS] == list(range(1, 22))
+    assert {lm.kind for lm in LANDMARKS} == {"G", "OG", "L"}
+    assert KEYS[:8] == ("ankle_girth", "calf_girth", "knee_girth", "thigh_girth", "wrist_girth",
+                        "upper_arm_girth", "hip_girth", "waist_girth")
+    header = (_need(ANSUR) / "ANSUR II FEMALE Public.csv").read_text().splitlines()[0].lower()
+    columns = set(header.split(","))
+    for lm in LANDMARKS:
+        assert set(lm.ansur2_variables()) <= columns, lm.key
+        assert lm.definition
+
+
+@pytest.fixture(scope="module")
+def makehuman_female():
+    return _analysed(MAKEHUMAN / "makehuman_female.glb")
+
+
+def test_measure_shapes_and_errors(makehuman_female):
+    t, m = makehuman_female
+    assert m.keys == KEYS and m.values.shape == (21,)
+    one = m.measure(t.positions)
+    assert one.shape == (21,) and one.dtype == np.float64
+    many = m.measure(np.stack([t.positions] * 3))
+    assert many.shape == (3, 21)
+    np.testing.assert_allclose(many, np.tile(m.values, (3, 1)), rtol=1e-5)  # float32 input
+    np.testing.assert_allclose(m.measure(t.positions.astype(np.float64)), m.values, rtol=1e-12)
+    np.testing.assert_allclose(m.measure_proxies(t.positions[m.vertices][None])[0], one)
+    assert set(m.as_dict(one)) == set(KEYS)
+    with pytest.raises(MeasureError, match="makehuman_female.*expected"):
+        m.measure(t.positions[:-1])
+    with pytest.raises(MeasureError, match="girth must be"):
+        m.measure(t.positions, girth="tape")
+
+
+def test_only_proxy_vertices_matter(makehuman_female):
+    t, m = makehuman_female
+    p = t.positions.astype(np.float64).copy()
+    others = np.setdiff1d(np.arange(t.num_vertices), m.vertices)
+    p[others] += np.random.default_rng(0).normal(0, 0.05, (others.size, 3))
+    np.testing.assert_array_equal(m.measure(p), m.values)
+
+
+def test_polygon_perimeter_is_never_below_the_tape(makehuman_female):
+    t, m = makehuman_female
+    tape = m.measure(t.positions.astype(np.float64))
+    poly = m.measure(t.positions.astype(np.float64), girth="polygon")
+    girth = np.array([lm.kind == "G" for lm in LANDMARKS])
+    assert (poly[girth] >= tape[girth] - 1e-9).all()
+    np.testing.assert_array_equal(poly[~girth], tape[~girth])
+
+
+def test_similar_bodies_measure_alike(makehuman_female):
+    """Scaled by 1.1: 1.1 x; turned about +Y by an odd angle and moved: the same. Both with
+    the template's proxies, and by analysing the transformed template afresh."""
+    t, m = makehuman_female
+    p = t.positions.astype(np.float64)
+    rot = _rotation([0, 1, 0], 71.3)
+    np.testing.assert_allclose(m.measure(1.1 * p), 1.1 * m.values, rtol=1e-9)
+    np.testing.assert_allclose(m.measure(p @ rot.T + [3.0, 0.2, -7.0]), m.values, rtol=1e-9)
+    scaled = analyse(_transformed(t, scale=1.1))
+    np.testing.assert_allclose(scaled.values, 1.1 * m.values, rtol=0.002)
+    turned = analyse(_transformed(t, rot=rot, shift=(3.0, 0.2, -7.0)))
+    np.testing.assert_allclose(turned.values, m.values, rtol=0.002)
+
+
+def test_deformed_bodies_measure_by_interpolation(makehuman_female):
+    """Per-body anisotropic scaling: heights follow the vertical factor and a horizontal girth
+    the horizontal one (to 1e-3: the body's up, head over feet, leans 0.45 degrees forward, and
+    a stretch changes that lean a little)."""
+    t, m = makehuman_female
+    p = t.positions.astype(np.float64)
+    k = np.array([[1.0, 1.0, 1.0], [1.2, 1.0, 1.2], [1.0, 1.3, 1.0]])
+    out = m.measure(p[None] * k[:, None])
+    d = dict(zip(KEYS, (out / m.values).T, strict=True))
+    for key in ("body_height", "inside_leg", "waist_height"):
+        np.testing.assert_allclose(d[key], [1.0, 1.0, 1.3], rtol=1e-3)
+    np.testing.assert_allclose(d["waist_girth"], [1.0, 1.2, 1.0], rtol=1e-3)
+
+
+# --- against an independent slicer ---------------------------------------------------------------
+
+def _trimesh_girth(t: Template, origin: np.ndarray, normal: np.ndarray) -> float:
+    """trimesh's section of the whole mesh; the piece enclosing origin, taped (convex hull)."""
+    trimesh = pytest.importorskip("trimesh")
+    from trimesh.intersections import mesh_plane
+
+    mesh = trimesh.Trimesh(t.positions.astype(np.float64), t.triangles, process=True)
+    seg = mesh_plane(mesh, normal, origin)                          # (S, 2, 3)
+    helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
+    u = np.cross(normal, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    flat = np.stack([(seg - origin) @ u, (seg - origin) @ v], -1)   # (S, 2, 2)
+    key = np.round(flat.reshape(-1, 2) / 1e-9).astype(np.int64)
+    _, node = np.unique(key, axis=0, return_inverse=True)
+    node = node.reshape(-1, 2)
+    parent = list(range(int(node.max()) + 1))
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for a, b in node:
+        parent[find(int(a))] = find(int(b))
+    comp = np.array([find(int(a)) for a in node[:, 0]])
+    best = None
+    for c in np.unique(comp):
+        s = flat[comp == c]                                         # its segments
+        y0, y1 = s[:, 0, 1], s[:, 1, 1]
+        cross = (y0 > 0) != (y1 > 0)                                # straddle the +u ray?
+        x_at = s[:, 0, 0] + (s[:, 1, 0] - s[:, 0, 0]) * y0 / np.where(cross, y0 - y1, 1.0)
+        if np.count_nonzero(cross & (x_at > 0)) % 2:                # encloses the origin
+            per = _scipy_perimeter(s.reshape(-1, 2))
+            best = per if best is None else max(best, per)
+    assert best is not None
+    return best
+
+
+def test_mannequin_girths_match_trimesh():
+    t, m = _analysed(SCENES / "mannequin_female.glb")
+    p = t.positions.astype(np.float64)
+    for k, (lm, prog) in enumerate(zip(m.landmarks, m.programs, strict=True)):
+        if lm.kind != "G":
+            continue
+        pts = _girth_points(m, prog, p)
+        c = pts.mean(axis=0)
+        n = np.cross(pts - c, np.roll(pts, -1, axis=0) - c).sum(axis=0)
+        n /= np.linalg.norm(n)
+        theirs = 1000.0 * _trimesh_girth(t, c, n)
+        assert abs(m.values[k] - theirs) < 1.0, (lm.key, m.values[k], theirs)
+
+
+def _girth_points(m, prog, p: np.ndarray) -> np.ndarray:
+    """The template's slice points of a Girth program, from the Measurer's own tables."""
+    ij = m.vertices[m.edge_ij[prog.points]]
+    r = m.edge_r[prog.points][:, None]
+    return (1 - r) * p[ij[:, 0]] + r * p[ij[:, 1]]
+
+
+# --- bodies ---------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("sex", ["female", "male"])
+def test_a_and_t_pose_bindings_measure_alike(sex):
+    """The same body bound in A-pose and in T-pose: every measurement within 1 %.
+
+    The shipped T-pose mannequin is the A-pose mesh posed by skinning, so where skinning moves
+    the surface itself the two bodies differ, whatever measures them; that is detected by
+    measuring the T-pose vertices with the A-pose template's own proxies, and reported.
+    """
+    ta, a = _analysed(SCENES / f"mannequin_{sex}.glb")
+    tt, t = _analysed(SCENES / f"mannequin_{sex}_tpose.glb")
+    same_surface = np.abs(a.measure(tt.positions.astype(np.float64)) / a.values - 1) < 0.01
+    rel = t.values / a.values - 1
+    bad = [(k, f"{100 * r:+.2f}%") for k, r, s in zip(KEYS, rel, same_surface, strict=True)
+           if s and abs(r) >= 0.01]
+    assert not bad, bad
+    moved = [k for k, s in zip(KEYS, same_surface, strict=True) if not s]
+    if moved:
+        pytest.xfail(f"mannequin_{sex}_tpose's surface is not the A-pose body's at {moved} "
+                     "(its skinning moves the torso there with the arms)")
+
+
+def _ansur_ranges(sex: str) -> dict[str, tuple[float, float]]:
+    with open(_need(ANSUR) / f"ANSUR II {sex.upper()} Public.csv", newline="",
+              encoding="utf-8", errors="replace") as f:
+        rows = list(csv.reader(f))
+    head = [h.strip().lower() for h in rows[0]]
+    col = {name: np.array([float(r[head.index(name)]) for r in rows[1:] if r])
+           for lm in LANDMARKS for name in lm.ansur2_variables()}
+    out = {}
+    for lm in LANDMARKS:
+        names = lm.ansur2_variables()
+        if names:
+            v = col[names[0]] - (col[names[1]] if len(names) > 1 else 0.0)
+            out[lm.key] = (float(v.min()), float(v.max()))
+    return out
+
+
+# Where a MakeHuman body lies outside the ANSUR II range of its sex, and why it is still an
+# adult's measurement: the key is allowed this fraction beyond the range, no more.
+MAKEHUMAN_OUTSIDE = {
+    # The default female's wrist is slighter than any of the 1,986 ANSUR II women's (122 mm
+    # against a minimum of 124 mm); it is the body's, the girth at the wrist joint is a minimum.
+    ("female", "wrist_girth"): 0.03,
+    # Joint to joint: the MakeHuman rigs' upper arm bones are 232 / 252 mm, while ANSUR II
+    # tapes from the acromion, 3-5 cm above the shoulder joint (see LANDMARKS).
+    ("female", "upper_arm_length"): 0.10,
+    ("male", "upper_arm_length"): 0.10,
+}
+
+
+@pytest.mark.parametrize("sex", ["female", "male"])
+def test_makehuman_bodies_are_plausible_adults(sex):
+    _, m = _analysed(MAKEHUMAN / f"makehuman_{sex}.glb")
+    ranges = _ansur_ranges(sex)
+    for key, (lo, hi) in ranges.items():
+        slack = MAKEHUMAN_OUTSIDE.get((sex, key), 0.0)
+        v = m.values[KEYS.index(key)]
+        assert lo * (1 - slack) <= v <= hi * (1 + slack), (key, v, lo, hi)
+    assert np.isfinite(m.values).all() and (m.values > 0).all()
+
+
+@pytest.mark.parametrize("name", ["CesiumMan.glb", "RiggedFigure.glb"])
+def test_khronos_figures_measure(name):
+    t, m = _analysed(KHRONOS / name)
+    assert np.isfinite(m.values).all() and (m.values > 0).all()
+    height = m.values[KEYS.index("body_height")]
+    assert 1000 < height < 2000                       # both are about 1.5 m tall
+    assert m.values[KEYS.index("inside_leg")] < m.values[KEYS.index("waist_height")] < height
+
+
+def test_landmark_errors_name_template_and_landmark(makehuman_female):
+    """Without the right shin's triangles there is no ankle to tape."""
+    t, _ = makehuman_female
+    knee_y, ankle_y = 0.446, 0.068                                # the rig's calf_r / foot_r
+    p = t.positions
+    shin = ((p[:, 0] < 0) & (p[:, 1] > ankle_y + 0.02) & (p[:, 1] < knee_y - 0.02))
+    keep = ~shin[t.triangles.astype(np.int64)].any(axis=1)
+    broken = dataclasses.replace(t, triangles=t.triangles[keep], name="shinless")
+    with pytest.raises(LandmarkError, match="shinless: ankle_girth: no closed slice loop"):
+        analyse(broken)
+
+
+# --- the command line --------------------------------------------------------------------------
+
+def test_cli_measure(capsys):
+    path = _need(MAKEHUMAN / "makehuman_female.glb")
+    assert main(["measure", str(path), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["units"] == "mm" and doc["template"] == str(path)
+    assert list(doc["measurements"]) == list(KEYS)
+    assert doc["landmarks"]["waist_girth"]["ansur2"] == "waistcircumference"
+    _, m = _analysed(path)
+    np.testing.assert_allclose(list(doc["measurements"].values()), m.values, atol=0.051)
+    assert main(["measure", str(path)]) == 0
+    table = capsys.readouterr().out
+    assert "waist_girth" in table and "waistcircumference" in table and "mm" in table
+    assert main(["measure", str(path.with_name("nothing.glb"))]) == 2
