@@ -18,18 +18,24 @@ are differences of joint coordinates that assume a vertical limb. Where ANSUR II
 that definition is used, and `LANDMARKS` says so per landmark:
 
 - limb girths are perpendicular to the bone; the calf is the maximum and the ankle the minimum
-  over a range of the lower leg (ANSUR), the thigh is at the gluteal furrow, 30 mm below the
+  over a range of the lower leg (ANSUR), the thigh is at the gluteal furrow, just below the
   crotch (ANSUR), the wrist at the wrist joint and the knee at the knee joint (Table 1), the
   upper arm at mid-length (ANSUR's biceps level; ANSUR tapes it flexed, a mannequin's is not);
 - torso girths are horizontal (perpendicular to the body's up): the hip at the greatest
   backward protrusion of the buttocks, the chest at the bust point (greatest forward
   protrusion), the waist at the omphalion; a mesh shows no navel reliably, so its level is
   estimated from the skeleton (`WAIST_FRACTION`);
-- heights (stature, crotch, waist) are vertical in the bind pose, from the soles; arm lengths
-  are joint-to-joint distances along the bone, which is what ANSUR's arm-hanging lengths are
-  when the arm is not vertical;
+- heights (stature, crotch, waist) are vertical in the bind pose, from the soles; the arm
+  lengths are joint-to-joint distances along the bone, Table 1's joints without its vertical
+  arm. They are posture-independent, but ANSUR's acromion lies 3-5 cm above the shoulder
+  joint's centre, so `upper_arm_length` runs that much short of acromion-radiale length;
 - the crotch and back curves lie in the mid-sagittal plane and end where the waist (and, for
-  the back, the neck joint's) level cuts them.
+  the back, the neck joint's) level cuts them. They follow the midline's skin: where a tape
+  would bridge the gluteal cleft (2-3 cm deep on the bodies here) the curve dips into it, so
+  `back_lower_torso` reads short of ANSUR's posterior crotch length.
+
+Levels and offsets scale with the body (fractions of stature or of bones), so a template
+scaled by k is sliced at the scaled places and measures exactly k times as much.
 
 Table 1 measures the right side; so does this. Units: the template's metres in, millimetres
 out, as ANSUR reports them.
@@ -37,7 +43,7 @@ out, as ANSUR reports them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -68,6 +74,10 @@ THIGH_BELOW_CROTCH = 0.018   # ANSUR's thigh girth is at the gluteal furrow (30 
 HIP_ABOVE_CROTCH = 0.012     # the hip level is searched from here up to the waist (20 mm)
 ANKLE_RANGE = (0.60, 0.90)   # fraction of knee -> ankle searched for the minimum (ankle girth)
 CALF_RANGE = (0.15, 0.60)    # ... and for the maximum (calf girth)
+# Fraction of waist -> shoulder joint height searched for the bust point: not from the waist
+# itself, or a belly that sticks out further than the bust would be taken for it. (ANSUR II
+# means: the chest height is 0.60 (women) and 0.67 (men) of the way.)
+CHEST_RANGE = (0.35, 0.90)
 UPPER_ARM_AT = 0.5           # fraction of shoulder -> elbow where the upper arm is taped
 SCAN_STEPS = 16              # candidate planes per searched level; then as many again, finer
 # Stature's ends: the highest of this many head vertices, the lowest of this many vertices
@@ -89,8 +99,8 @@ LANDMARKS: tuple[Landmark, ...] = (
              "girth at the knee joint, perpendicular to the mean of the thigh and calf axes "
              "(Table 1); ANSUR II has no knee circumference"),
     Landmark("thigh_girth", 4, "G", "thighcircumference", "104",
-             "girth perpendicular to the thigh through its axis 30 mm below the crotch (ANSUR: "
-             "gluteal furrow; Table 1: 1/4 of hip to knee)"),
+             "girth perpendicular to the thigh through its axis 1.8% of stature (30 mm) below "
+             "the crotch (ANSUR: gluteal furrow; Table 1: 1/4 of hip to knee)"),
     Landmark("wrist_girth", 5, "G", "wristcircumference", "127",
              "girth perpendicular to the forearm at the wrist joint (Table 1; ANSUR: at the "
              "stylion)"),
@@ -99,7 +109,7 @@ LANDMARKS: tuple[Landmark, ...] = (
              "Table 1: 1/4 of shoulder to elbow)"),
     Landmark("hip_girth", 7, "G", "buttockcircumference", "24",
              "horizontal girth at the greatest backward protrusion of the buttocks, searched "
-             "from 20 mm above the crotch to the waist (ANSUR)"),
+             "from 1.2% of stature (20 mm) above the crotch to the waist (ANSUR)"),
     Landmark("waist_girth", 8, "G", "waistcircumference", "114",
              "horizontal girth at the omphalion level, estimated 27% of the way from the hip "
              "joints to the neck joint (ANSUR II: at the omphalion)"),
@@ -109,10 +119,10 @@ LANDMARKS: tuple[Landmark, ...] = (
              "the crotch point (the curve's lowest point)"),
     Landmark("back_lower_torso", 10, "OG", "crotchlengthposterioromphalion", "43",
              "surface length in the mid-sagittal plane from the crotch point up to the waist "
-             "level at the back"),
+             "level at the back (into the gluteal cleft, which a tape would bridge)"),
     Landmark("chest_girth", 11, "G", "chestcircumference", "34",
-             "horizontal girth at the bust point, the torso's greatest forward protrusion "
-             "between the waist and the shoulder joints (ANSUR)"),
+             "horizontal girth at the bust point, the torso's greatest forward protrusion over "
+             "35-90% of the way from the waist up to the shoulder joints (ANSUR)"),
     Landmark("back_width", 12, "L", "biacromialbreadth", "11",
              "left-right extent of the back half of the torso, horizontally halfway between "
              "the top spine joint and the neck joint (Table 1)"),
@@ -130,8 +140,9 @@ LANDMARKS: tuple[Landmark, ...] = (
              "surface length along the back's midline from the waist level up to the neck "
              "joint's level (ANSUR: cervicale to waist; Table 1: neck to spine joint)"),
     Landmark("upper_arm_length", 18, "L", "acromionradialelength", "92",
-             "shoulder joint to elbow joint along the bone (Table 1 assumes a vertical arm; "
-             "Table 2's #92 is shoulder-elbow length, taped round the flexed elbow)"),
+             "shoulder joint to elbow joint along the bone (Table 1 without its vertical arm); "
+             "ANSUR's acromion is 3-5 cm above the shoulder joint, so this reads that much "
+             "short"),
     Landmark("forearm_length", 19, "L", "radialestylionlength", "88",
              "elbow joint to wrist joint along the bone"),
     Landmark("scye_length", 20, "L", None, "90",
@@ -526,14 +537,10 @@ def _measurer(an: _Analysis, template: Template, programs: list) -> Measurer:
 
     fixed = []
     for prog in programs:
-        if isinstance(prog, Girth):
-            prog = Girth(fix(prog.points), prog.hint)
-        elif isinstance(prog, (Curve, Breadth)):
-            prog = type(prog)(fix(prog.points), *(() if isinstance(prog, Breadth)
-                                                  else (prog.part,)))
-        elif isinstance(prog, Height):
-            prog = Height(*(Level(lv.reduce, fix(lv.points), lv.anchor)
-                            for lv in (prog.top, prog.bottom)))
+        if isinstance(prog, Height):
+            prog = Height(*(replace(lv, points=fix(lv.points)) for lv in (prog.top, prog.bottom)))
+        elif hasattr(prog, "points"):
+            prog = replace(prog, points=fix(prog.points))
         fixed.append(prog)
     cut_ab = np.array([c[:2] for c in px.cuts], dtype=np.int64).reshape(-1, 2)
     cut_s = np.array([c[2] for c in px.cuts], dtype=np.float64)
@@ -541,7 +548,8 @@ def _measurer(an: _Analysis, template: Template, programs: list) -> Measurer:
     a_idx = np.zeros((len(px.anchors), width), dtype=np.int64)
     a_w = np.zeros((len(px.anchors), width))
     for k, (idx, w) in enumerate(px.anchors):
-        a_idx[k, :idx.size], a_w[k, :w.size] = idx, w
+        a_idx[k], a_w[k, :w.size] = idx[0], w                      # padding: weight 0
+        a_idx[k, :idx.size] = idx
     vertices, inv = np.unique(np.concatenate([ij.ravel(), a_idx.ravel()]), return_inverse=True)
     m = Measurer(template=an.name, num_vertices=int(an.p.shape[0]), landmarks=LANDMARKS,
                  programs=tuple(fixed), vertices=vertices,
@@ -646,8 +654,10 @@ def analyse(template: Template, rig: Rig | None = None,
     prog["hip_girth"] = an.girth(hip)
     prog["waist_girth"] = an.girth(an.need_loop(_TRUNK, an.axis_point(waist), up,
                                                 "waist_girth", "the waist"))
-    chest = an.girth(search("chest_girth", _TRUNK, an.axis_point, up, waist,
-                            float(an.h(shoulder)), lambda c: front_of(c).max(), "the chest"))
+    rise = float(an.h(shoulder)) - waist
+    chest = an.girth(search("chest_girth", _TRUNK, an.axis_point, up,
+                            waist + CHEST_RANGE[0] * rise, waist + CHEST_RANGE[1] * rise,
+                            lambda c: front_of(c).max(), "the chest"))
     prog["chest_girth"] = chest
     prog["chest_width"] = Breadth(chest.points)
 

@@ -38,10 +38,11 @@ from .errors import CrowdError
 
 MM_PER_M = 1000.0  # templates are in metres (glTF), measurements in millimetres (ANSUR)
 GIRTH_MODES = ("hull", "polygon")
-# A turn at a hull vertex counts as straight below this many float ulps of the slice's squared
-# size: collinear points may stay on a hull edge (they do not change its length) and rounding
-# never removes a true vertex; at float32 that is 1e-5 of the size across, 4 µm on a 40 cm
-# slice, and moves a perimeter by far less (second order).
+# A turn (cross product) at a hull vertex counts as straight below this many float ulps of the
+# slice's squared size: points in line may stay on a hull edge (they do not change its length)
+# and rounding never removes a true vertex. At float32 a point then counts as on an edge when
+# it is within 8e-6 size^2 / |edge| of it (3 µm for a 40 cm slice's longest edges), which moves
+# a perimeter by far less (the change is second order).
 HULL_TURN_ULPS = 64
 # Bodies are measured in chunks of about this many (body, proxy point) pairs, bounding the
 # temporaries to a few hundred MB.
@@ -350,7 +351,7 @@ class Measurer:
     cut_s : (C,) float64 fraction from the first. Proxy point p < E is edge point p, p >= E is
         cut point p - E.
     anchor_index : (A, M) int64 rows into `vertices`; anchor_weight : (A, M) float64, each row
-        summing to 1 (zero-padded).
+        summing to 1 (padded with weight 0 on the row's first vertex).
     anchor_names : A joint roles ('head', 'foot_l', ...).
     values : (21,) float64 the template's own measurements, mm.
     """

@@ -300,6 +300,28 @@ def test_deformed_bodies_measure_by_interpolation(makehuman_female):
     np.testing.assert_allclose(d["waist_girth"], [1.0, 1.2, 1.0], rtol=1e-3)
 
 
+def test_girths_of_noisy_bodies_match_scipy(makehuman_female):
+    """Bodies jittered vertex by vertex (2 mm), where the template's hull vertices are often
+    not the body's: every girth equals scipy's hull of the same interpolated points, projected
+    on the loop's own Newell plane."""
+    t, m = makehuman_female
+    rng = np.random.default_rng(5)
+    bodies = t.positions[None].astype(np.float64) + rng.normal(0, 0.002, (6, t.num_vertices, 3))
+    got = m.measure(bodies)
+    for k, (lm, prog) in enumerate(zip(m.landmarks, m.programs, strict=True)):
+        if lm.kind != "G":
+            continue
+        for b, p in enumerate(bodies):
+            pts = _girth_points(m, prog, p)
+            c = pts.mean(axis=0)
+            n = np.cross(pts - c, np.roll(pts, -1, axis=0) - c).sum(axis=0)
+            n /= np.linalg.norm(n)
+            u = np.cross(n, np.eye(3)[int(np.argmin(np.abs(n)))])
+            u /= np.linalg.norm(u)
+            flat = np.stack([(pts - c) @ u, (pts - c) @ np.cross(n, u)], axis=1)
+            assert got[b, k] == pytest.approx(1000 * _scipy_perimeter(flat), abs=1e-6), lm.key
+
+
 # --- against an independent slicer ---------------------------------------------------------------
 
 def _trimesh_girth(t: Template, origin: np.ndarray, normal: np.ndarray) -> float:
