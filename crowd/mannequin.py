@@ -11,7 +11,8 @@ animated body:
 3. a closed manifold mesh of it (`crowd.surface`: surface nets, projection onto the field,
    tangential relaxation);
 4. skin weights from distances to the bones, restricted per body region, smoothed over the mesh;
-5. looping `walk` (with forward root motion) and `idle` clips.
+5. looping `walk` (with forward root motion and an arm swing opposite to the legs) and `idle`
+   clips, in which the arms hang near the body, clear of torso and thighs (`ARM_HANG`).
 
 The A-pose (arms 45 degrees down) is the body that is meshed; the T-pose template is the same
 mesh with the arms raised by linear blend skinning, so vertex i is the same body point in both.
@@ -693,6 +694,52 @@ IDLE_CYCLE_S = 3.0      # one slow weight shift and breath
 CLIP_KEYS = 31          # keys per cycle, first == last
 
 
+# The arms hang in the clips, not in the 45-degree bind. Per sex, in degrees: the upper arm's
+# angle from the vertical in the frontal plane, and the forearm's carrying angle (outward at
+# the elbow; larger in women, whose wider hips the hands must clear). The shoulder girdle
+# settles CLAVICLE_DROP_DEG below its bind pose.
+ARM_HANG = {"female": (12.0, 8.0), "male": (10.0, 6.0)}
+CLAVICLE_DROP_DEG = 3.0
+
+
+def _arm_pose(q: np.ndarray, side: str, hang: tuple[float, float], flexion, elbow, lift=0.0,
+              protraction=0.0) -> None:
+    """Write the local rotations of one arm into q (N, J, 4), in place.
+
+    side : "_l" | "_r"; hang : (upper arm from vertical, carrying angle), an ARM_HANG value;
+    the others are (N,) degrees or scalars. flexion: shoulder flexion (the hand moves to +Z)
+    of the hanging arm; elbow: forearm flexion (folds forward); lift: the clavicle's elevation
+    above its dropped rest; protraction: the clavicle's forward swing. The upper arm is first
+    brought down from the bind (about Z), then flexed about the clavicle's X, so flexion is a
+    sagittal swing of the hanging arm.
+    """
+    n = q.shape[0]
+    flexion, elbow, lift, protraction = (np.broadcast_to(np.asarray(v, dtype=np.float64), (n,))
+                                         for v in (flexion, elbow, lift, protraction))
+    mirror = 1.0 if side == "_l" else -1.0
+    x, y, z = np.eye(3)
+    upper, carrying = hang
+    down = 90.0 - upper - A_POSE_DEG - CLAVICLE_DROP_DEG   # from the bind, below the clavicle
+    # Rotations about +Z raise the left arm and lower the right one; about +Y they take the
+    # left shoulder back and the right one forward.
+    q[:, J["clavicle" + side]] = quat_multiply(_rot(y, -mirror * protraction),
+                                               _rot(z, mirror * (lift - CLAVICLE_DROP_DEG)))
+    q[:, J["upper_arm" + side]] = quat_multiply(_rot(x, -flexion),
+                                                _rot(z, np.full(n, -mirror * down)))
+    # Forearm, in the upper arm's frame (where the arm still points along its bind direction):
+    # the carrying angle opens it outward in the frontal plane, then it flexes about the elbow.
+    carried = _rotate_z(arm_direction(A_POSE_DEG) * (mirror, 1.0, 1.0), mirror * carrying)
+    hinge = np.cross(carried, z)                       # a positive angle folds it to +Z
+    q[:, J["forearm" + side]] = quat_multiply(_rot(hinge, elbow),
+                                              _rot(z, np.full(n, mirror * carrying)))
+
+
+def _rotate_z(v: np.ndarray, deg: float) -> np.ndarray:
+    """(3,) vector v rotated by deg degrees about +Z."""
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+
+
 def _bump(phase: np.ndarray, centre: float, width: float) -> np.ndarray:
     """Periodic Gaussian bump on the unit phase circle."""
     d = (phase - centre + 0.5) % 1.0 - 0.5
@@ -709,31 +756,34 @@ def _walk_angles(phase: np.ndarray) -> dict[str, np.ndarray]:
         "ankle": (-6.0 * _bump(phase, 0.05, 0.035) + 9.0 * _bump(phase, 0.42, 0.1)
                   - 17.0 * _bump(phase, 0.62, 0.045) + 2.0 * _bump(phase, 0.85, 0.08)),
         "toe": 22.0 * _bump(phase, 0.57, 0.05),
-        "shoulder": 3.0 - 16.0 * c,   # the arm swings back as its own leg swings forward
-        "elbow": 16.0 - 9.0 * c,
+        # The arm swings opposite to its own leg: back (extension) at that leg's heel strike,
+        # forward at its push-off; the elbow bends more on the forward swing.
+        "shoulder": 2.0 - 19.0 * c,
+        "elbow": 22.0 - 12.0 * c,
     }
 
 
-def _walk_pose(times: np.ndarray, skel: Skeleton) -> tuple[np.ndarray, np.ndarray]:
+def _walk_pose(times: np.ndarray, skel: Skeleton, hang: tuple[float, float]
+               ) -> tuple[np.ndarray, np.ndarray]:
     """Local rotations (N, J, 4) and pelvis translations (N, 3) of the walk before the floor
-    and forward-speed adjustment (root at its bind height, no forward motion)."""
+    and forward-speed adjustment (root at its bind height, no forward motion); hang: the arms'
+    rest (ARM_HANG)."""
     n = times.shape[0]
     phase = times / WALK_CYCLE_S
     q = _identity_quats(n, len(JOINT_NAMES))
     x, y, z = np.eye(3)
-    d = arm_direction(A_POSE_DEG)
-    for side, mirror, offset in (("_l", 1.0, 0.0), ("_r", -1.0, 0.5)):
-        a = _walk_angles((phase + offset) % 1.0)
+    for side, offset in (("_l", 0.0), ("_r", 0.5)):
+        own = (phase + offset) % 1.0   # this side's gait phase
+        a = _walk_angles(own)
         # Flexion is a rotation about -X for hip, ankle, toe and shoulder (the distal end
         # moves to +Z) and about +X for the knee (the foot moves back).
         q[:, J["thigh" + side]] = _rot(x, -a["hip"])
         q[:, J["calf" + side]] = _rot(x, a["knee"])
         q[:, J["foot" + side]] = _rot(x, -a["ankle"])
         q[:, J["toe" + side]] = _rot(x, -a["toe"])
-        q[:, J["upper_arm" + side]] = _rot(x, -a["shoulder"])
-        elbow_axis = np.cross(d * (mirror, 1.0, 1.0), z)   # forearm folds forward
-        q[:, J["forearm" + side]] = _rot(elbow_axis, a["elbow"])
-        q[:, J["clavicle" + side]] = _rot(y, 2.0 * mirror * np.cos(2 * np.pi * phase))
+        # the shoulder girdle swings back with its arm
+        _arm_pose(q, side, hang, a["shoulder"], a["elbow"],
+                  protraction=-2.0 * np.cos(2 * np.pi * own))
     c, s = np.cos(2 * np.pi * phase), np.sin(2 * np.pi * phase)
     # Pelvis: turns with the swinging leg, drops on the swing side, sways over the stance leg.
     q[:, J["pelvis"]] = quat_multiply(_rot(y, -5.0 * c), _rot(z, 3.0 * s))
@@ -746,9 +796,11 @@ def _walk_pose(times: np.ndarray, skel: Skeleton) -> tuple[np.ndarray, np.ndarra
     return q, root
 
 
-def _idle_pose(times: np.ndarray, skel: Skeleton) -> tuple[np.ndarray, np.ndarray]:
+def _idle_pose(times: np.ndarray, skel: Skeleton, hang: tuple[float, float]
+               ) -> tuple[np.ndarray, np.ndarray]:
     """Local rotations (N, J, 4) and pelvis translations (N, 3) of the idle: the weight moves
-    from foot to foot with the feet planted, and the chest rises once per cycle."""
+    from foot to foot with the feet planted, the chest and shoulders rise once per cycle, the
+    arms (at rest as `hang`, ARM_HANG) hang relaxed at the sides."""
     n = times.shape[0]
     w = 2 * np.pi * times / IDLE_CYCLE_S
     q = _identity_quats(n, len(JOINT_NAMES))
@@ -764,10 +816,9 @@ def _idle_pose(times: np.ndarray, skel: Skeleton) -> tuple[np.ndarray, np.ndarra
         q[:, J["foot" + side]] = _rot(z, lean)
         # the unloaded knee softens
         q[:, J["calf" + side]] = _rot(x, 2.5 * (1.0 - mirror * np.sin(w)))
-        q[:, J["upper_arm" + side]] = _rot(x, -1.5 * np.sin(w + 0.7))
-        q[:, J["clavicle" + side]] = _rot(z, mirror * 1.2 * np.sin(w - 1.0))
-        q[:, J["forearm" + side]] = _rot(np.cross(arm_direction(A_POSE_DEG) * (mirror, 1, 1), z),
-                                         4.0 + 2.0 * np.sin(w + 0.3))
+        # relaxed arms, a little forward; the shoulders rise with the breath
+        _arm_pose(q, side, hang, 3.0 - 1.5 * np.sin(w + 0.7), 14.0 + 2.0 * np.sin(w + 0.3),
+                  lift=1.2 * np.sin(w - 1.0))
     q[:, J["spine_1"]] = _rot(z, -0.6 * roll)
     q[:, J["spine_3"]] = _rot(x, -1.2 * np.sin(w - 1.0))     # breathing: the chest lifts
     q[:, J["head"]] = quat_multiply(_rot(y, 3.0 * np.sin(w + 1.2)), _rot(z, -0.5 * roll))
@@ -813,17 +864,18 @@ def _channels(rotations: np.ndarray, root: np.ndarray, times: np.ndarray) -> lis
     return out
 
 
-def _clips(mesh: _Mesh, joints, weights, pose: str) -> tuple[list[Clip], dict]:
-    """The walk and idle clips for the `pose` bind, and their metadata for Template.extras."""
+def _clips(mesh: _Mesh, joints, weights, sex: str, pose: str) -> tuple[list[Clip], dict]:
+    """The walk and idle clips of `sex` for the `pose` bind, and their metadata for
+    Template.extras."""
     skel = mesh.skeleton
     offsets = _offsets(skel.positions)
     t_walk = np.linspace(0.0, WALK_CYCLE_S, CLIP_KEYS)
-    q, root = _walk_pose(t_walk, skel)
+    q, root = _walk_pose(t_walk, skel, ARM_HANG[sex])
     root = _grounded(mesh, joints, weights, q, root)
     speed = _walk_speed(mesh, joints, weights, q, root, t_walk)
     root[:, 2] += speed * t_walk
     t_idle = np.linspace(0.0, IDLE_CYCLE_S, CLIP_KEYS)
-    qi, root_i = _idle_pose(t_idle, skel)
+    qi, root_i = _idle_pose(t_idle, skel, ARM_HANG[sex])
     root_i = _grounded(mesh, joints, weights, qi, root_i)
     if pose == "t":
         q = _rebind_rotations(q, t_pose_rotations(), offsets)
@@ -857,7 +909,7 @@ def build_mannequin(sex: str = "female", pose: str = "a") -> Template:
         world = _world(_offsets(bind), t_pose_rotations()[None])
         positions = _skin(positions, joints, weights, bind, world)[0]
         bind = world[0, :, :3, 3]
-    clips, clip_meta = _clips(mesh, joints, weights, pose)
+    clips, clip_meta = _clips(mesh, joints, weights, sex, pose)
     nj = len(JOINT_NAMES)
     m = mesh.means
     template = Template(

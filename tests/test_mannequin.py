@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import ConvexHull
+from scipy.spatial import ConvexHull, cKDTree
 
 from crowd import gltf_io, mannequin, sdf, surface
 from crowd.animation import rest_pose
@@ -284,6 +284,73 @@ def test_walk_keeps_feet_above_the_floor(sex, committed):
     # The pelvis bobs and sways, and the legs swing: the knees bend in swing.
     hips = posed.world[:, t.node_names.index("pelvis"), 1, 3]
     assert 0.005 < hips.max() - hips.min() < 0.08
+
+
+ARM_CLEARANCE = 0.01   # metres; forearm and hand skin stay this far outside torso and legs
+TRUNK_AND_LEGS = ("pelvis", "spine_1", "spine_2", "spine_3", "thigh_l", "thigh_r",
+                  "calf_l", "calf_r")
+
+
+def arm_clearance(t, clip, samples=45):
+    """Signed distance (m) from each frame's forearm and hand vertices to the torso and leg
+    skin, minimised over `samples` times spanning the clip: the nearest torso/leg vertex and its
+    normal give the side, so a vertex inside the body counts negative. (N,) per frame."""
+    names = np.array(t.joint_names())
+    top = names[t.joints[np.arange(t.num_vertices), np.argmax(t.weights, axis=1)]]
+    arm = np.nonzero(np.char.startswith(top, "forearm") | np.char.startswith(top, "hand"))[0]
+    body = np.nonzero(np.isin(top, TRUNK_AND_LEGS))[0]
+    assert len(arm) > 500 and len(body) > 5000
+    times = np.linspace(0.0, t.clip(clip).duration, samples)
+    posed = pose_template(t, clip, times, loop=False)
+    out = np.empty(samples)
+    for k in range(samples):
+        p, nrm = posed.positions[k].astype(np.float64), posed.normals[k].astype(np.float64)
+        dist, i = cKDTree(p[body]).query(p[arm])
+        side = np.einsum("ij,ij->i", p[arm] - p[body[i]], nrm[body[i]])
+        out[k] = np.where(side < 0, -dist, dist).min()
+    return out
+
+
+@pytest.mark.parametrize("key", CASES, ids=lambda k: "-".join(k))
+def test_arms_hang_clear_of_the_body(key, committed):
+    """In both clips the arms hang near the body (not in the 45-degree bind) and no forearm or
+    hand vertex comes within ARM_CLEARANCE of, let alone inside, the torso or the legs."""
+    t = committed[key]
+    names = t.joint_names()
+    for clip in ("walk", "idle"):
+        gap = arm_clearance(t, clip)
+        assert gap.min() > ARM_CLEARANCE, f"{clip}: {1000 * gap.min():.1f} mm at " \
+            f"t = {gap.argmin() / (len(gap) - 1) * t.clip(clip).duration:.2f} s"
+        times = np.linspace(0.0, t.clip(clip).duration, 12)
+        world = pose_template(t, clip, times).world
+        for side in ("_l", "_r"):
+            upper = (world[:, names.index("forearm" + side), :3, 3]
+                     - world[:, names.index("upper_arm" + side), :3, 3])
+            frontal = np.degrees(np.arctan2(np.abs(upper[:, 0]), -upper[:, 1]))
+            assert np.all((4.0 < frontal) & (frontal < 16.0)), (clip, side, frontal)
+
+
+def test_walk_swings_the_arms_against_the_legs(committed):
+    """At a heel strike the leg in front has its arm behind, the other arm in front, and the
+    forward elbow bends more; the swing is about 30 to 50 degrees peak to peak."""
+    t = committed[("female", "a")]
+    names = t.joint_names()
+    times = np.linspace(0.0, t.clip("walk").duration, 23)
+    w = pose_template(t, "walk", times).world[:, :, :3, 3]
+    g = {n: w[:, names.index(n)] for n in names}
+    for side, other in (("_l", "_r"), ("_r", "_l")):
+        leg = g["foot" + side][:, 2] - g["foot" + other][:, 2]          # this foot ahead
+        arm = g["hand" + side][:, 2] - g["upper_arm" + side][:, 2]      # this hand ahead
+        assert np.corrcoef(leg, arm)[0, 1] < -0.8
+        upper = g["forearm" + side] - g["upper_arm" + side]
+        swing = np.degrees(np.arctan2(upper[:, 2], -upper[:, 1]))
+        assert 30.0 < swing.max() - swing.min() < 50.0
+        fore = g["hand" + side] - g["forearm" + side]
+        elbow = np.degrees(np.arccos(np.einsum("ij,ij->i", upper, fore)
+                                     / np.linalg.norm(upper, axis=1)
+                                     / np.linalg.norm(fore, axis=1)))
+        assert 5.0 < elbow.min() < 20.0 and 25.0 < elbow.max() < 45.0
+        assert elbow[np.argmax(swing)] > elbow[np.argmin(swing)] + 10.0
 
 
 def test_same_body_point_in_both_poses_under_the_clip(committed):
