@@ -38,7 +38,7 @@ stamp=.venv/.crowd-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   echo "setup: installing crowd and its test extras into .venv"
   .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -e ".[test,window]"
+  .venv/bin/python -m pip install -q -e ".[test,window,plot]"
   touch "$stamp"
 fi
 

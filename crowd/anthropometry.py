@@ -1,0 +1,376 @@
+"""Populations of body measurements: ANSUR II women and men, and the paper's Table 2.
+
+Sources
+-------
+`ansur2` — a Gaussian copula fitted to the public ANSUR II data (Gordon et al. 2014), per sex:
+every key's own distribution is the survey's empirical one (201 quantiles, so skewed girths
+stay skewed and no sample leaves the survey's [min, max]), and the keys are tied together by
+the correlation of their normal scores (a real body, not 21 independent dice). A plain
+multivariate normal would put a 2.5 m woman or a negative girth in every few thousand samples
+and cannot hold the girths' right skew; the copula does both at the cost of 21 x 201 numbers.
+The model is computed by `tools/ansur_stats.py` into `crowd/data/ansur2_stats.json`.
+
+Keys follow `crowd.landmarks.LANDMARKS`, which names the ANSUR II variable behind each (some are
+differences, e.g. waist_knee_length = waistheightomphalion - kneeheightmidpatella). Two keys
+have no ANSUR II variable — knee_girth and scye_length — so `ansur2` samples leave them out and
+a fitted body keeps them as its other measurements make them. Weight is sampled alongside
+(`weight_kg`) for reports (stature is body_height).
+
+`table2` — the paper's Table 2 (ANSUR 1988 women), as the paper uses it: independent normals
+per key, truncated to the table's [min, max]. Its caption says centimetres, but its figures are
+millimetres (a 1629 cm woman is 16 m tall), and its wrist row (mean 790, SD 38, range 673–939)
+cannot be a wrist girth (ANSUR II women: about 155 mm) — it is most likely another variable's
+row pasted in. We keep the table as printed in `TABLE2_AS_PRINTED` and correct the wrist row to
+the ANSUR II female wrist girth's figures in `TABLE2`. Table 2 describes women only.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from statistics import NormalDist
+
+import numpy as np
+
+from .errors import CrowdError
+
+SEXES = ("female", "male")
+SOURCES = ("ansur2", "table2")
+SURVEY_FILES = {"female": "ANSUR II FEMALE Public.csv", "male": "ANSUR II MALE Public.csv"}
+STATS_PATH = Path(__file__).resolve().parent / "data" / "ansur2_stats.json"
+EXTRA_COLUMNS = ("weight_kg",)
+QUANTILES = 201  # points of each key's empirical distribution kept in the shipped model
+
+# Table 2 of Kasap & Magnenat-Thalmann 2011 as printed: key -> (ANSUR 1988 id, min, max, mean,
+# SD), millimetres (the caption's "centimeters" is wrong).
+TABLE2_AS_PRINTED: dict[str, tuple[str, float, float, float, float]] = {
+    "ankle_girth": ("06", 159, 249, 205, 12),
+    "calf_girth": ("29", 285, 459, 352, 23),
+    "knee_girth": ("72", 302, 461, 365, 23),
+    "thigh_girth": ("104", 454, 748, 580, 45),
+    "wrist_girth": ("127", 673, 939, 790, 38),
+    "upper_arm_girth": ("12", 213, 371, 281, 22),
+    "hip_girth": ("24", 787, 1189, 966, 60),
+    "waist_girth": ("114", 610, 1108, 791, 82),
+    "front_lower_torso": ("40-43", 214, 426, 300, 24),
+    "back_lower_torso": ("43", 207, 413, 306, 25),
+    "chest_girth": ("34", 711, 1176, 907, 63),
+    "back_width": ("11", 301, 417, 362, 17),
+    "chest_width": ("33", 222, 375, 279, 19),
+    "inside_leg": ("39", 594, 948, 771, 44),
+    "waist_knee_length": ("119-73", 426, 637, 523, 27),
+    "waist_height": ("119", 802, 1175, 982, 48),
+    "back_length": ("111", 363, 555, 442, 24),
+    "upper_arm_length": ("92", 282, 401, 335, 17),
+    "forearm_length": ("88", 157, 312, 243, 15),
+    "scye_length": ("90", 142, 235, 185, 14),
+    "body_height": ("100", 1428, 1870, 1629, 63),
+}
+# The wrist row corrected to ANSUR II women's wrist circumference (mean, SD, min, max of the
+# 1,986 women, rounded to the mm like the rest of the table).
+TABLE2 = dict(TABLE2_AS_PRINTED, wrist_girth=("127", 131, 186, 155, 8))
+
+
+class PopulationError(CrowdError, ValueError):
+    """A population request that cannot be met; says which argument and why."""
+
+
+# --- the raw survey ---------------------------------------------------------------------------
+
+@dataclass
+class Survey:
+    """One ANSUR II CSV: subject ids (n,) and every measurement column (n,) float64 in the
+    survey's units (millimetres; weightkg in tenths of a kilogram)."""
+
+    path: Path
+    ids: np.ndarray
+    columns: dict[str, np.ndarray]
+
+
+def read_survey(path: str | Path) -> Survey:
+    """Read an ANSUR II public CSV (measurement columns run from the second to 'Gender')."""
+    path = Path(path)
+    # One Ethnicity value in the male file is not valid UTF-8; it is never used.
+    with open(path, newline="", encoding="utf-8", errors="replace") as f:
+        rows = [r for r in csv.reader(f) if r]
+    header = [h.strip().lower() for h in rows[0]]
+    if header[0] != "subjectid" or "gender" not in header:
+        raise PopulationError(f"{path}: not an ANSUR II public CSV (header starts "
+                              f"{header[:3]})")
+    stop = header.index("gender")
+    body = np.array([r[:stop] for r in rows[1:]], dtype=np.float64)
+    return Survey(path, body[:, 0].astype(np.int64),
+                  {name: body[:, k] for k, name in enumerate(header[1:stop], start=1)})
+
+
+def ansur_expression(key: str) -> str | None:
+    """The ANSUR II variable (or 'a - b') behind a key, from crowd.landmarks."""
+    from .landmarks import LANDMARKS
+
+    for lm in LANDMARKS:
+        if lm.key == key:
+            return lm.ansur2
+    raise KeyError(f"unknown measurement key {key!r}")
+
+
+def survey_keys(survey: Survey) -> dict[str, np.ndarray]:
+    """Every key with an ANSUR II counterpart -> (n,) mm, plus weight_kg."""
+    from .landmarks import KEYS
+
+    out = {}
+    for key in KEYS:
+        expr = ansur_expression(key)
+        if expr is None:
+            continue
+        terms = [t.strip() for t in expr.split(" - ")]
+        value = survey.columns[terms[0]].copy()
+        for t in terms[1:]:
+            value -= survey.columns[t]
+        out[key] = value
+    out["weight_kg"] = survey.columns["weightkg"] / 10.0
+    return out
+
+
+def subject_targets(data_dir: str | Path, sex: str, subject_id: int) -> dict[str, float]:
+    """The measurements (mm) of one ANSUR II subject, keyed like the 21 landmarks."""
+    if sex not in SEXES:
+        raise PopulationError(f"sex must be female or male, got {sex!r}")
+    path = Path(data_dir) / SURVEY_FILES[sex]
+    if not path.is_file():
+        raise PopulationError(f"{path}: the ANSUR II {sex} CSV is not there")
+    survey = read_survey(path)
+    rows = np.nonzero(survey.ids == subject_id)[0]
+    if rows.size == 0:
+        raise PopulationError(f"{path}: no subject {subject_id} "
+                              f"(ids run {survey.ids.min()}..{survey.ids.max()})")
+    keys = survey_keys(survey)
+    return {k: float(v[rows[0]]) for k, v in keys.items() if k not in EXTRA_COLUMNS}
+
+
+# --- the copula model -------------------------------------------------------------------------
+
+_NORMAL = NormalDist()
+_cdf = np.vectorize(_NORMAL.cdf, otypes=[float])
+_inv_cdf = np.vectorize(_NORMAL.inv_cdf, otypes=[float])
+
+
+def normal_scores(x: np.ndarray) -> np.ndarray:
+    """(n, K) -> (n, K) van der Waerden scores Φ⁻¹((rank - 1/2) / n), ties averaged."""
+    n = x.shape[0]
+    ranks = np.zeros_like(x, dtype=np.float64)
+    for k in range(x.shape[1]):
+        order = np.argsort(x[:, k], kind="stable")
+        r = np.zeros(n)
+        r[order] = np.arange(1, n + 1)
+        # Average the ranks of tied values (survey values are whole millimetres).
+        vals, inv = np.unique(x[:, k], return_inverse=True)
+        sums = np.bincount(inv, weights=r)
+        counts = np.bincount(inv)
+        ranks[:, k] = (sums / counts)[inv]
+    return _inv_cdf((ranks - 0.5) / n)
+
+
+def fit_copula(values: dict[str, np.ndarray]) -> dict:
+    """Keys -> (n,) values of one sex -> the JSON-able model: keys, quantile table, normal-score
+    correlation, and the plain moments (for checks and reports)."""
+    keys = list(values)
+    x = np.stack([values[k] for k in keys], axis=1)
+    probs = np.linspace(0.0, 1.0, QUANTILES)
+    q = np.quantile(x, probs, axis=0).T                      # (K, Q)
+    z = normal_scores(x)
+    corr = np.corrcoef(z, rowvar=False)
+    return {
+        "keys": keys,
+        "subjects": int(x.shape[0]),
+        "quantiles": np.round(q, 4).tolist(),
+        "normal_score_correlation": np.round(corr, 6).tolist(),
+        "mean": np.round(x.mean(axis=0), 4).tolist(),
+        "sd": np.round(x.std(axis=0, ddof=1), 4).tolist(),
+        "correlation": np.round(np.corrcoef(x, rowvar=False), 6).tolist(),
+    }
+
+
+@dataclass
+class CopulaModel:
+    """One sex's population model. quantiles (K, Q), correlation (K, K) of normal scores."""
+
+    keys: list[str]
+    quantiles: np.ndarray
+    correlation: np.ndarray
+    mean: np.ndarray
+    sd: np.ndarray
+    survey_correlation: np.ndarray
+
+    def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """(n, K) values: correlated normal scores mapped through each key's quantiles."""
+        chol = np.linalg.cholesky(self.correlation + 1e-12 * np.eye(len(self.keys)))
+        z = rng.standard_normal((n, len(self.keys))) @ chol.T
+        u = _cdf(z)
+        probs = np.linspace(0.0, 1.0, self.quantiles.shape[1])
+        return np.stack([np.interp(u[:, k], probs, self.quantiles[k])
+                         for k in range(len(self.keys))], axis=1)
+
+
+def load_models(path: str | Path = STATS_PATH) -> dict[str, CopulaModel]:
+    """The shipped ANSUR II models by sex."""
+    doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    out = {}
+    for sex in SEXES:
+        m = doc[sex]
+        out[sex] = CopulaModel(m["keys"], np.array(m["quantiles"]),
+                               np.array(m["normal_score_correlation"]), np.array(m["mean"]),
+                               np.array(m["sd"]), np.array(m["correlation"]))
+    return out
+
+
+# --- sampling ---------------------------------------------------------------------------------
+
+@dataclass
+class Population:
+    """N people's target measurements.
+
+    keys : column names (measurement keys in mm, then weight_kg where the source has it).
+    values : (N, K) float64. sex : (N,) 'female' | 'male'.
+    """
+
+    keys: list[str]
+    values: np.ndarray
+    sex: np.ndarray
+    source: str
+
+    def column(self, key: str) -> np.ndarray:
+        return self.values[:, self.keys.index(key)]
+
+    def targets(self, i: int) -> dict[str, float]:
+        """Person i's measurement targets (the 21-key subset this source gives)."""
+        return {k: float(self.values[i, j]) for j, k in enumerate(self.keys)
+                if k not in EXTRA_COLUMNS}
+
+
+def _table2_sample(n: int, rng: np.random.Generator) -> tuple[list[str], np.ndarray]:
+    keys = list(TABLE2)
+    lo = np.array([TABLE2[k][1] for k in keys], float)
+    hi = np.array([TABLE2[k][2] for k in keys], float)
+    mu = np.array([TABLE2[k][3] for k in keys], float)
+    sd = np.array([TABLE2[k][4] for k in keys], float)
+    # Truncated normals by inverse transform: uniform between the CDF at min and at max.
+    a, b = _cdf((lo - mu) / sd), _cdf((hi - mu) / sd)
+    u = a + rng.random((n, len(keys))) * (b - a)
+    return keys, mu + sd * _inv_cdf(np.clip(u, 1e-12, 1 - 1e-12))
+
+
+def sample_population(count: int, sex: str = "female", source: str = "ansur2", seed: int = 0,
+                      female_fraction: float = 0.5,
+                      models: dict[str, CopulaModel] | None = None) -> Population:
+    """`count` people of `sex` ('female' | 'male' | 'mixed', mixed by female_fraction) from
+    `source` ('ansur2' | 'table2'), reproducible by `seed`."""
+    if not isinstance(count, int) or count < 1:
+        raise PopulationError(f"count must be a positive integer, got {count!r}")
+    if sex not in (*SEXES, "mixed"):
+        raise PopulationError(f"sex must be female, male or mixed, got {sex!r}")
+    if source not in SOURCES:
+        raise PopulationError(f"source must be one of {', '.join(SOURCES)}, got {source!r}")
+    rng = np.random.default_rng(seed)
+    if sex == "mixed":
+        female = rng.random(count) < female_fraction
+    else:
+        female = np.full(count, sex == "female")
+    if source == "table2":
+        if not female.all():
+            raise PopulationError("source table2 is ANSUR 1988 women only (the paper's Table 2);"
+                                  " use --source ansur2 for men")
+        keys, values = _table2_sample(count, rng)
+        return Population(keys, values, np.full(count, "female"), source)
+    models = models or load_models()
+    keys = models["female"].keys
+    values = np.zeros((count, len(keys)))
+    for s, mask in (("female", female), ("male", ~female)):
+        if mask.any():
+            if models[s].keys != keys:
+                raise PopulationError(f"{STATS_PATH}: the female and male models disagree on "
+                                      "their keys; regenerate it with tools/ansur_stats.py")
+            values[mask] = models[s].sample(int(mask.sum()), rng)
+    return Population(list(keys), values, np.where(female, "female", "male"), source)
+
+
+def percentiles(model: CopulaModel, key: str, values: np.ndarray) -> np.ndarray:
+    """Survey percentile (0-100) of each value of `key` within this sex's distribution."""
+    k = model.keys.index(key)
+    probs = np.linspace(0.0, 100.0, model.quantiles.shape[1])
+    q = model.quantiles[k]
+    return np.interp(values, q, probs)
+
+
+def write_csv(path: str | Path, pop: Population) -> Path:
+    """One row per person: index, sex, then every key (mm; weight in kg), written atomically."""
+    from .io_util import atomic_write_text
+
+    lines = [",".join(["person", "sex", *pop.keys])]
+    for i in range(len(pop.sex)):
+        lines.append(",".join([str(i), str(pop.sex[i]),
+                               *(f"{v:.1f}" for v in pop.values[i])]))
+    return atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+
+def plot_population(path: str | Path, pop: Population,
+                    models: dict[str, CopulaModel] | None = None) -> Path:
+    """Histograms of the samples (bars) over the survey's distribution (line) for every key,
+    one panel each, per sex present; written atomically as PNG. Needs matplotlib."""
+    try:
+        import matplotlib
+    except ImportError:
+        raise PopulationError("--plot needs matplotlib (pip install 'crowd[plot]')") from None
+    matplotlib.use("Agg")
+    import io
+
+    import matplotlib.pyplot as plt
+
+    from .io_util import atomic_write_bytes
+
+    models = models or (load_models() if pop.source == "ansur2" else None)
+    keys = pop.keys
+    cols = 5
+    rows = -(-len(keys) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.3 * rows), squeeze=False)
+    colours = {"female": "#c0392b", "male": "#2e6fb0"}
+    for ax, k in zip(axes.flat, keys, strict=False):
+        j = keys.index(k)
+        x = pop.values[:, j]
+        edges = np.linspace(np.percentile(x, 0.2), np.percentile(x, 99.8), 31)
+        width = edges[1] - edges[0]
+        for sex in SEXES:
+            mask = pop.sex == sex
+            if not mask.any():
+                continue
+            share = mask.mean()
+            ax.hist(x[mask], bins=edges, alpha=0.45, color=colours[sex], density=False,
+                    weights=np.full(mask.sum(), 1.0 / len(x)), label=f"{sex} samples")
+            ref = None
+            if models is not None:
+                q = models[sex].quantiles[models[sex].keys.index(k)]
+                cdf = np.interp(edges, q, np.linspace(0, 1, q.shape[0]))
+                ref = np.diff(cdf) * share
+            elif k in TABLE2:
+                _, lo, hi, mu, sd = TABLE2[k]
+                z = (np.clip(edges, lo, hi) - mu) / sd
+                cdf = _cdf(z)
+                ref = np.diff(cdf) / (_cdf((hi - mu) / sd) - _cdf((lo - mu) / sd)) * share
+            if ref is not None:
+                ax.step(edges[:-1] + width / 2, ref, where="mid", color=colours[sex], lw=1.4,
+                        label=f"{sex} survey")
+        ax.set_title(k + (" (kg)" if k == "weight_kg" else " (mm)"), fontsize=9)
+        ax.tick_params(labelsize=7)
+        ax.set_yticks([])
+    for ax in list(axes.flat)[len(keys):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7)
+    fig.suptitle(f"{len(pop.sex)} sampled people ({pop.source}) over the survey's distribution",
+                 fontsize=11)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())

@@ -1,0 +1,112 @@
+"""Populations: the shipped ANSUR II model, correlated sampling, Table 2, `crowd sample`."""
+
+import json
+import struct
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import SHARED
+from crowd.anthropometry import (STATS_PATH, SURVEY_FILES, TABLE2, TABLE2_AS_PRINTED,
+                                 PopulationError, load_models, percentiles, read_survey,
+                                 sample_population, survey_keys)
+
+DATA = SHARED / "data" / "ansur2"
+needs_data = pytest.mark.skipif(not DATA.is_dir(),
+                                reason="../shared/data/ansur2 absent (the raw ANSUR II CSVs)")
+
+
+@needs_data
+def test_shipped_model_is_what_the_script_computes():
+    sys.path.insert(0, str(STATS_PATH.parents[2] / "tools"))
+    import ansur_stats
+
+    assert ansur_stats.render(ansur_stats.compute(DATA)) == STATS_PATH.read_text()
+
+
+@pytest.mark.parametrize("sex", ["female", "male"])
+def test_ten_thousand_samples_keep_the_survey(sex):
+    model = load_models()[sex]
+    pop = sample_population(10_000, sex=sex, seed=11)
+    assert pop.keys == model.keys and len(pop.keys) == 20  # 19 keys + weight
+    x = pop.values
+    np.testing.assert_array_less(np.abs(x.mean(axis=0) / model.mean - 1), 0.01)
+    np.testing.assert_array_less(np.abs(x.std(axis=0, ddof=1) / model.sd - 1), 0.05)
+    corr = np.corrcoef(x, rowvar=False)
+    assert np.abs(corr - model.survey_correlation).max() < 0.05
+    # Correlated, not independent dice: stature and inside leg move together.
+    k = pop.keys
+    assert corr[k.index("body_height"), k.index("inside_leg")] > 0.8
+    # Inside the survey's own range: no negative girths, no 2.5 m women.
+    lo, hi = model.quantiles[:, 0], model.quantiles[:, -1]
+    assert np.all(x >= lo) and np.all(x <= hi)
+
+
+@needs_data
+def test_model_moments_are_the_surveys():
+    values = survey_keys(read_survey(DATA / SURVEY_FILES["female"]))
+    model = load_models()["female"]
+    for j, key in enumerate(model.keys):
+        assert model.mean[j] == pytest.approx(values[key].mean(), abs=1e-3)
+        assert model.quantiles[j, 0] == values[key].min()
+
+
+def test_seed_reproduces_and_mixed_mixes():
+    a = sample_population(500, sex="mixed", seed=3)
+    b = sample_population(500, sex="mixed", seed=3)
+    np.testing.assert_array_equal(a.values, b.values)
+    assert 0.4 < (a.sex == "female").mean() < 0.6
+    men = a.column("body_height")[a.sex == "male"].mean()
+    women = a.column("body_height")[a.sex == "female"].mean()
+    assert men - women > 100
+
+
+def test_table2_is_corrected_and_truncated():
+    assert TABLE2_AS_PRINTED["wrist_girth"][3] == 790 and TABLE2["wrist_girth"][3] == 155
+    pop = sample_population(5000, sex="female", source="table2", seed=1)
+    assert len(pop.keys) == 21
+    for j, key in enumerate(pop.keys):
+        _, lo, hi, mu, sd = TABLE2[key]
+        x = pop.values[:, j]
+        assert lo <= x.min() and x.max() <= hi
+        assert abs(x.mean() - mu) < 0.1 * sd + 1
+    with pytest.raises(PopulationError, match="women only"):
+        sample_population(10, sex="male", source="table2")
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"count": 0}, "count"), ({"count": 5, "sex": "other"}, "sex"),
+    ({"count": 5, "source": "ansur1988"}, "source")])
+def test_bad_requests(kwargs, match):
+    with pytest.raises(PopulationError, match=match):
+        sample_population(**kwargs)
+
+
+def test_percentiles_follow_the_quantiles():
+    model = load_models()["female"]
+    j = model.keys.index("body_height")
+    median = model.quantiles[j, model.quantiles.shape[1] // 2]
+    assert percentiles(model, "body_height", np.array([median]))[0] == pytest.approx(50)
+
+
+def test_cli_sample_writes_csv_and_plot(tmp_path):
+    pytest.importorskip("matplotlib", reason="--plot needs matplotlib (the plot extra)")
+    out, plot = tmp_path / "people.csv", tmp_path / "dist.png"
+    res = subprocess.run([sys.executable, "-m", "crowd.cli", "sample", "--count", "300",
+                          "--sex", "mixed", "--seed", "4", "--out", str(out), "--plot",
+                          str(plot)], capture_output=True, text=True, check=True)
+    assert f"wrote {out}" in res.stdout
+    lines = out.read_text().splitlines()
+    assert len(lines) == 301 and lines[0].startswith("person,sex,ankle_girth")
+    head = plot.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n"
+    width, height = struct.unpack(">II", head[16:24])
+    assert width > 800 and height > 500 and plot.stat().st_size > 20_000
+
+
+def test_shipped_model_is_numbers_only():
+    doc = json.loads(STATS_PATH.read_text())
+    assert set(doc["female"]) >= {"keys", "quantiles", "normal_score_correlation"}
+    assert doc["female"]["subjects"] == 1986 and doc["male"]["subjects"] == 4082
