@@ -108,15 +108,16 @@ def run_bench(template: Template, sizes: list[int], size: tuple[int, int] = (640
                      perspective(np.radians(45), size[0] / size[1], 0.5, 10 * half + 50),
                      *size)
         fbo, _ = _frame_targets(ctx, *size)
-        def draw():
+        def draw(fbo=fbo, cam=cam, gpu=gpu):
             fbo.use()
             ctx.enable(moderngl.DEPTH_TEST)
             fbo.clear(*BACKGROUND, 1.0, depth=1.0)
             draw_floor(ctx, cam, np.zeros(3), 150.0)
             gpu.draw(cam)
 
-        passes = {"pose": lambda t: gpu.pose(t), "skin": lambda t: gpu.skin(),
-                  "cull": lambda t: gpu.cull(cam), "draw": lambda t: draw()}
+        passes = {"pose": gpu.pose, "skin": lambda t, gpu=gpu: gpu.skin(),
+                  "cull": lambda t, gpu=gpu, cam=cam: gpu.cull(cam),
+                  "draw": lambda t, draw=draw: draw()}
         totals = {k: 0.0 for k in passes}
         queries = {k: ctx.query(time=True) for k in passes}
         frame_total = 0.0

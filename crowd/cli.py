@@ -13,7 +13,8 @@ def _size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(x) for x in text.lower().split("x"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, e.g. 800x1000; got {text!r}")
+        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, e.g. 800x1000; got "
+                                         f"{text!r}") from None
     if not (16 <= w <= 8192 and 16 <= h <= 8192):
         raise argparse.ArgumentTypeError(f"size {w}x{h} outside 16..8192 pixels per side")
     return w, h

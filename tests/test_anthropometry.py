@@ -9,9 +9,18 @@ import numpy as np
 import pytest
 
 from conftest import SHARED
-from crowd.anthropometry import (STATS_PATH, SURVEY_FILES, TABLE2, TABLE2_AS_PRINTED,
-                                 PopulationError, load_models, percentiles, read_survey,
-                                 sample_population, survey_keys)
+from crowd.anthropometry import (
+    STATS_PATH,
+    SURVEY_FILES,
+    TABLE2,
+    TABLE2_AS_PRINTED,
+    PopulationError,
+    load_models,
+    percentiles,
+    read_survey,
+    sample_population,
+    survey_keys,
+)
 
 DATA = SHARED / "data" / "ansur2"
 needs_data = pytest.mark.skipif(not DATA.is_dir(),

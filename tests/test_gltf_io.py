@@ -36,7 +36,6 @@ from crowd.transforms import (
     quat_from_axis_angle,
     quat_to_matrix,
     to_gltf,
-    transform_points,
     trs_matrix,
 )
 

@@ -11,8 +11,8 @@ import pytest
 from conftest import MODELS, MODELS_MISSING
 from crowd import gltf_io
 from crowd.crowdpose import Crowd, bake_clips, bake_error, crowd_palette, sample_baked
-from crowd.gpu.crowd_gpu import CrowdGPU, render_frame
 from crowd.gpu import layout
+from crowd.gpu.crowd_gpu import CrowdGPU, render_frame
 from crowd.skinning import linear_blend_skin
 from helpers import cylinder_chain
 

@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import cylinder_chain
 from scipy.spatial import ConvexHull
 
 from crowd import gltf_io, landmarks
@@ -24,6 +23,7 @@ from crowd.landmarks import KEYS, LANDMARKS, LandmarkError, analyse, section
 from crowd.measure import MeasureError, convex_hull_perimeter, loop_girth
 from crowd.template import Template
 from crowd.transforms import quat_from_axis_angle, quat_to_matrix
+from helpers import cylinder_chain
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"

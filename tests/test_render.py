@@ -8,7 +8,6 @@ from crowd.camera import Camera
 from crowd.gpu.offscreen import BACKGROUND, render_meshes
 from crowd.png import read_png, write_png
 from crowd.skinning import pose_template
-
 from helpers import cylinder_chain
 
 

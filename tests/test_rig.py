@@ -18,12 +18,19 @@ import pytest
 from crowd import gltf_io
 from crowd.animation import rest_pose
 from crowd.errors import CrowdError
-from crowd.rig import (REQUIRED_ROLES, ROLES, Rig, RigError, find_rig, lcs_matrices,
-                       load_mapping, name_hint)
+from crowd.rig import (
+    REQUIRED_ROLES,
+    ROLES,
+    Rig,
+    RigError,
+    find_rig,
+    lcs_matrices,
+    load_mapping,
+    name_hint,
+)
 from crowd.skinning import global_matrices, local_matrices, pose_template
 from crowd.template import Template
 from crowd.transforms import decompose_trs, quat_from_axis_angle, quat_to_matrix
-
 from helpers import cylinder_chain
 
 # MakeHuman (Unreal-style) joint names -> Mixamo's.

@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 import pytest
+from test_rig import CHANGES, load
 
 from crowd import gltf_io
 from crowd.animation import rest_pose
@@ -26,8 +27,6 @@ from crowd.segmentation import REGION_ID, REGIONS, SEGMENT_COLORS, SEGMENTS, seg
 from crowd.skinning import global_matrices, local_matrices, pose_template
 from crowd.template import Template
 from crowd.transforms import decompose_trs, quat_from_axis_angle, quat_to_matrix
-
-from test_rig import CHANGES, load
 
 MAKEHUMAN = ["makehuman/makehuman_female.glb", "makehuman/makehuman_male.glb"]
 ALL = MAKEHUMAN + ["khronos/CesiumMan.glb", "khronos/RiggedFigure.glb"]

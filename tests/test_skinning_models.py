@@ -5,6 +5,7 @@ Needs ../shared (the Khronos samples and the MakeHuman bodies); skips with a rea
 
 import base64
 import warnings
+
 import numpy as np
 import pygltflib
 import pytest

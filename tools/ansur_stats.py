@@ -14,8 +14,14 @@ import argparse
 import json
 from pathlib import Path
 
-from crowd.anthropometry import SEXES, STATS_PATH, SURVEY_FILES, fit_copula, read_survey, \
-    survey_keys
+from crowd.anthropometry import (
+    SEXES,
+    STATS_PATH,
+    SURVEY_FILES,
+    fit_copula,
+    read_survey,
+    survey_keys,
+)
 from crowd.io_util import atomic_write_text
 
 REPO = Path(__file__).resolve().parents[1]

@@ -84,7 +84,8 @@ def render_meshes(positions: np.ndarray, normals: np.ndarray, triangles: np.ndar
     finally:
         for obj in (vao, vbo, ibo):
             obj.release()
-    return Picture(rgb=np.ascontiguousarray(rgb[::-1]), coverage=np.ascontiguousarray(d[::-1] < 1.0))
+    return Picture(rgb=np.ascontiguousarray(rgb[::-1]),
+                   coverage=np.ascontiguousarray(d[::-1] < 1.0))
 
 
 
