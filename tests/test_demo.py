@@ -129,6 +129,19 @@ def test_keys_through_glfw_callbacks(scene, xvfb, tmp_path, monkeypatch):
         press(glfw.KEY_MINUS)
         press(glfw.KEY_MINUS)
         assert st.speed < speed
+        press(glfw.KEY_C)
+        assert st.by_segment and all(p.use_vertex_colors for p in win.view.pipelines)
+        st.paused = True  # the same pose in both pictures
+        win.run(frames=1, screenshot=tmp_path / "segments.png")
+        press(glfw.KEY_C)
+        assert not any(p.use_vertex_colors for p in win.view.pipelines)
+        win.run(frames=1, screenshot=tmp_path / "clothes.png")
+        st.paused = False
+        segs, clothes = read_png(tmp_path / "segments.png"), read_png(tmp_path / "clothes.png")
+        people = np.abs(clothes.astype(int) - segs.astype(int)).max(axis=-1) > 30
+        assert people.mean() > 0.005  # the bodies changed colour ...
+        assert (segs[~people] == clothes[~people]).mean() > 0.95  # ... and nothing else did
+        st.screenshots.clear()
         before = np.concatenate([g.crowd.phase for g in win.view.groups])
         press(glfw.KEY_R)
         after = np.concatenate([g.crowd.phase for g in win.view.groups])
