@@ -202,3 +202,38 @@ def test_vertex_colours_replace_person_colours():
     blue = (split[..., 2].astype(int) - split[..., 0] > 60) & drawn
     assert red.sum() > 100 and blue.sum() > 100
     assert np.abs(grey[drawn].astype(int)[:, 0] - grey[drawn][:, 2]).max() < 40
+
+
+def test_each_persons_silhouette_matches_its_own_vertices():
+    """Four people apart from each other, each in its own hue: the pixels of each hue near a
+    person (its projected box grown by 12 px; the people stand further apart) span that
+    person's projected vertices within 2 px."""
+    from crowd.camera import Camera
+
+    tpl = cylinder_chain(lengths=(0.4, 0.4, 0.4))
+    baked = bake_clips(tpl)
+    crowd = Crowd(clip=np.zeros(4, int), phase=np.array([0.1, 0.5, 0.9, 1.3]),
+                  speed=np.ones(4), position=np.array([[-3.0, 0, 0], [-1.0, 0, 0.5],
+                                                       [1.0, 0, -0.5], [3.0, 0, 0]]),
+                  heading=np.array([0.0, 0.7, -0.4, 2.0]))
+    hues = np.array([[0.9, 0.05, 0.05], [0.05, 0.8, 0.05], [0.05, 0.1, 0.9], [0.8, 0.8, 0.05]])
+    gpu = CrowdGPU(tpl, baked)
+    gpu.set_crowd(crowd, hues)
+    gpu.pose(0.0)
+    gpu.skin()
+    pos = gpu.positions()
+    cam = Camera.framing(pos.reshape(-1, 3), 400, 240, view="front")
+    img = render_frame([gpu], 0.0, cam, floor=False).astype(float)
+    drawn = np.abs(img - img[0, 0]).max(axis=-1) > 25
+    chroma = img / np.maximum(img.sum(axis=-1, keepdims=True), 1)
+    ref = hues / hues.sum(axis=1, keepdims=True)
+    who = np.argmin(np.linalg.norm(chroma[..., None, :] - ref, axis=-1), axis=-1)
+    yy, xx = np.mgrid[0:240, 0:400]
+    for k in range(4):
+        px = cam.project(pos[k])
+        lo, hi = px[:, :2].min(axis=0) - 12, px[:, :2].max(axis=0) + 12
+        near = (xx >= lo[0]) & (xx <= hi[0]) & (yy >= lo[1]) & (yy <= hi[1])
+        ys, xs = np.nonzero(drawn & (who == k) & near)
+        np.testing.assert_allclose([xs.min(), ys.min()], px[:, :2].min(axis=0), atol=2.0)
+        np.testing.assert_allclose([xs.max() + 1, ys.max() + 1], px[:, :2].max(axis=0),
+                                   atol=2.0)
