@@ -61,6 +61,18 @@ def reach_radius(template: Template, slack: float = 1.02) -> float:
 def visible(palette: np.ndarray, root: int, root_bind: np.ndarray, radius: float,
             planes: np.ndarray) -> np.ndarray:
     """(N, J, 4, 4) palettes -> (N,) bool: the sphere touches the frustum."""
-    c = palette[:, root, :3, :3] @ root_bind + palette[:, root, :3, 3]   # (N, 3)
+    c = sphere_centres(palette, root, root_bind)
     dist = c @ planes[:, :3].T + planes[:, 3]                            # (N, 6)
     return np.all(dist >= -radius, axis=1)
+
+
+def sphere_centres(palette: np.ndarray, root: int, root_bind: np.ndarray) -> np.ndarray:
+    """(N, J, 4, 4) palettes -> (N, 3) posed root joints, the spheres' centres."""
+    return palette[:, root, :3, :3] @ root_bind + palette[:, root, :3, 3]
+
+
+def sphere_pixels(centres: np.ndarray, eye: np.ndarray, radius: float,
+                  pixels_per_radian: float) -> np.ndarray:
+    """(N,) approximate on-screen diameter (px) of each bounding sphere."""
+    dist = np.maximum(np.linalg.norm(centres - eye, axis=1), 1e-6)
+    return 2.0 * radius * pixels_per_radian / dist

@@ -2,7 +2,12 @@
 // Cull pass: one invocation per person. Its bounding sphere (centre: the skeleton root joint
 // as posed, radius: the template's reach from that joint, valid in any pose of rigid bones)
 // is tested against the six frustum planes; the person's indirect draw command gets one
-// instance when any part of the sphere is inside, none otherwise. Twin: crowd/culling.py.
+// instance when any part of the sphere is inside, none otherwise. The sphere's size on screen
+// picks the level of detail (its index range). Twins: crowd/culling.py, crowd/lod.py.
+
+#ifndef LOD_MAX
+#error "LOD_MAX (the most levels of detail) must be defined"
+#endif
 
 layout(local_size_x = 64) in;
 
@@ -23,9 +28,14 @@ uniform uint u_joints;       // J
 uniform uint u_root_joint;   // skin joint whose posed position centres the sphere
 uniform vec3 u_root_bind;    // that joint's bind-pose position
 uniform float u_radius;      // sphere radius (m)
-uniform uint u_index_count;  // 3 * triangles
 uniform uint u_stride;       // vertices per person in the skinned output
 uniform vec4 u_planes[6];    // inward normals (xyz) and offsets (w): inside when dot >= 0
+uniform vec3 u_eye;          // camera position
+uniform float u_pixels_per_radian;  // picture height / 2 / tan(fov_y / 2)
+uniform uint u_levels;       // levels of detail in use (1..LOD_MAX)
+uniform uint u_lod_first[LOD_MAX];  // first index of each level
+uniform uint u_lod_count[LOD_MAX];  // index count of each level
+uniform float u_lod_pixels[LOD_MAX];  // below this many pixels of sphere, the next level
 
 void main() {
     uint i = gl_GlobalInvocationID.x;
@@ -35,7 +45,12 @@ void main() {
     for (int k = 0; k < 6; ++k) {
         visible = visible && dot(u_planes[k].xyz, c) + u_planes[k].w >= -u_radius;
     }
+    float pixels = 2.0 * u_radius * u_pixels_per_radian / max(distance(c, u_eye), 1e-6);
+    uint level = 0u;
+    for (uint k = 0u; k + 1u < u_levels; ++k) {
+        level += pixels < u_lod_pixels[k] ? 1u : 0u;
+    }
     uint person = u_first + i;
-    commands[i] = DrawCommand(u_index_count, visible ? 1u : 0u, 0u,
+    commands[i] = DrawCommand(u_lod_count[level], visible ? 1u : 0u, u_lod_first[level],
                               int(person * u_stride), person);
 }

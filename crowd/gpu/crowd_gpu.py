@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import moderngl
 import numpy as np
 
-from .. import culling
+from .. import culling, lod
 from ..camera import Camera
 from ..crowdpose import BakedClips, Crowd
 from ..template import Template
@@ -30,6 +30,7 @@ MAX_GROUPS = 65535  # GL's guaranteed minimum of GL_MAX_COMPUTE_WORK_GROUP_COUNT
 # GL_SHADER_STORAGE_BUFFER_OFFSET_ALIGNMENT is at most 256 bytes by the GL 4.3 spec (moderngl
 # does not report it), so 256-aligned range offsets are valid on every driver.
 SSBO_OFFSET_ALIGN = 256
+LOD_MAX = 4  # levels of detail the cull pass can choose from
 
 
 # glDrawElementsIndirect's command: count, instanceCount, firstIndex, baseVertex, baseInstance.
@@ -68,12 +69,14 @@ class CrowdGPU:
         defines = {"MAX_NODES": self.num_nodes}
         self.pose_prog = shaders.compute(self.ctx, "pose.comp", defines)
         self.skin_prog = shaders.compute(self.ctx, "skin.comp")
-        self.cull_prog = shaders.compute(self.ctx, "cull.comp")
+        self.cull_prog = shaders.compute(self.ctx, "cull.comp", {"LOD_MAX": LOD_MAX})
         self.draw_prog = shaders.program(self.ctx, "crowd.vert", "mesh.frag")
         self.root_joint = culling.root_joint(template)
         self.root_bind = culling.bind_joint_positions(template)[self.root_joint]
         self.radius = culling.reach_radius(template)
-        self.indices = self.ctx.buffer(template.triangles.astype(np.uint32).tobytes())
+        self.levels = lod.build_levels(template)
+        self.use_lod = True
+        self.indices = self.ctx.buffer(self.levels.indices.tobytes())
         self.vertex_colors = self.ctx.buffer(reserve=16 * self.num_vertices)
         self.vertex_colors.clear()
         self.use_vertex_colors = False
@@ -222,8 +225,16 @@ class CrowdGPU:
         prog["u_root_joint"].value = self.root_joint
         prog["u_root_bind"].value = tuple(float(x) for x in self.root_bind)
         prog["u_radius"].value = self.radius
-        prog["u_index_count"].value = int(self.template.triangles.size)
         prog["u_stride"].value = self.stride
+        prog["u_eye"].value = tuple(float(x) for x in camera.eye)
+        prog["u_pixels_per_radian"].value = pixels_per_radian(camera)
+        levels = len(self.levels.count) if self.use_lod else 1
+        pad = LOD_MAX - len(self.levels.count)
+        prog["u_levels"].value = levels
+        prog["u_lod_first"].value = tuple(int(x) for x in self.levels.first) + (0,) * pad
+        prog["u_lod_count"].value = tuple(int(x) for x in self.levels.count) + (0,) * pad
+        prog["u_lod_pixels"].value = tuple(lod.LOD_PIXELS) + (0.0,) * (LOD_MAX
+                                                                       - len(lod.LOD_PIXELS))
         for chunk in self.chunks():
             self._bind_chunk(chunk, "PALETTE", "COMMANDS")
             prog["u_count"].value = chunk.count
@@ -252,10 +263,13 @@ class CrowdGPU:
         self.vertex_colors.bind_to_storage_buffer(layout.BINDINGS["VERTEX_COLORS"])
         self.vao.render_indirect(self.commands, moderngl.TRIANGLES, count=self.count)
 
+    def commands_array(self) -> np.ndarray:
+        """(N,) DRAW_COMMAND records the last cull pass wrote."""
+        return np.frombuffer(self.commands.read(), DRAW_COMMAND)[:self.count].copy()
+
     def visible(self) -> np.ndarray:
         """(N,) bool: which people the last cull pass kept."""
-        cmd = np.frombuffer(self.commands.read(), DRAW_COMMAND)[:self.count]
-        return cmd["instance_count"] > 0
+        return self.commands_array()["instance_count"] > 0
 
     # -- read-back ----------------------------------------------------------------------------
 
@@ -287,6 +301,11 @@ class CrowdGPU:
         for buf in [*self._people, *self._static.values()]:
             buf.release()
         self._people = []
+
+
+def pixels_per_radian(camera: Camera) -> float:
+    """Picture height / 2 / tan(fov_y / 2): a small angle's size in pixels."""
+    return camera.height / 2 * float(camera.proj[1, 1])
 
 
 def draw_floor(ctx: moderngl.Context, camera: Camera, centre: np.ndarray, half: float) -> None:
