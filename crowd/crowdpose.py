@@ -35,6 +35,7 @@ class BakedClips:
     rate, duration : (C,) float64.
     root : (C,) int, node whose translation carries root motion (-1: none).
     stride : (C, 3) float64, root translation gained per loop (zero when it loops in place).
+    root_rest : (C, 3) float64, that node's rest translation in the template (zero: none).
     names : clip names.
     """
 
@@ -47,6 +48,7 @@ class BakedClips:
     duration: np.ndarray
     root: np.ndarray
     stride: np.ndarray
+    root_rest: np.ndarray
     names: list[str]
 
 
@@ -95,6 +97,8 @@ def bake_clips(template: Template, names: list[str] | None = None,
         scales=np.concatenate(parts_s).astype(np.float32),
         first=np.array(first), count=np.array(count), rate=np.array(rates),
         duration=np.array(durations), root=np.array(roots), stride=np.array(strides),
+        root_rest=np.array([template.node_translations[r] if r >= 0 else np.zeros(3)
+                            for r in roots], dtype=np.float64),
         names=[c.name for c in clips])
 
 
@@ -106,6 +110,9 @@ class Crowd:
     position : (N, 3) m, where the root's parent space is put in the world;
     heading : (N,) rad about +Y (0: facing +Z).
     lane_length : (N,) m; > 0 wraps the root's forward travel into [0, lane_length).
+    node_delta : (N, M, 3) m, each body's adapted node rest translations minus the template's
+        (crowd.body's adapted skeleton); root_scale : (N,) its root-motion scale (leg ratio);
+        inverse_bind : (N, J, 4, 4) its inverse bind matrices. None: the template's body.
     """
 
     clip: np.ndarray
@@ -114,6 +121,13 @@ class Crowd:
     position: np.ndarray
     heading: np.ndarray
     lane_length: np.ndarray | None = None
+    node_delta: np.ndarray | None = None
+    root_scale: np.ndarray | None = None
+    inverse_bind: np.ndarray | None = None
+
+    @property
+    def has_bodies(self) -> bool:
+        return self.node_delta is not None
 
     def lanes(self) -> np.ndarray:
         """(N,) float32 lane lengths (zeros when none were given)."""
@@ -151,10 +165,16 @@ def sample_baked(baked: BakedClips, crowd: Crowd, time: float
     root = baked.root[c]
     moving = np.nonzero(root >= 0)[0]
     tr[moving, root[moving]] += (loops[moving, None] * baked.stride[c[moving]]).astype(f32)
+    if crowd.has_bodies:
+        rest = baked.root_rest[c[moving]].astype(f32)
+        scale = np.asarray(crowd.root_scale, f32)[moving, None]
+        tr[moving, root[moving]] = rest + scale * (tr[moving, root[moving]] - rest)
     lane = crowd.lanes()
     wrap = moving[lane[moving] > 0]
     z = tr[wrap, root[wrap], 2]
     tr[wrap, root[wrap], 2] = z - lane[wrap] * np.floor(z / lane[wrap])
+    if crowd.has_bodies:
+        tr += np.asarray(crowd.node_delta, f32)
     return tr, q, sc
 
 
@@ -172,7 +192,9 @@ def crowd_palette(template: Template, baked: BakedClips, crowd: Crowd, time: flo
     tr, q, sc = sample_baked(baked, crowd, time)
     world = global_matrices(trs_matrix(tr, q, sc), template.node_parents)
     world = placement_matrices(crowd)[:, None] @ world
-    return world[:, template.skin_joints] @ template.inverse_bind.astype(np.float64)
+    ibm = (np.asarray(crowd.inverse_bind, np.float64) if crowd.has_bodies
+           else template.inverse_bind.astype(np.float64))
+    return world[:, template.skin_joints] @ ibm
 
 
 def bake_error(template: Template, baked: BakedClips, samples: int = 997) -> float:

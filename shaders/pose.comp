@@ -21,6 +21,14 @@ layout(std430, binding = BINDING_CLIPS) readonly buffer Clips { ClipInfo clips[]
 layout(std430, binding = BINDING_NODES) readonly buffer Nodes { ivec4 nodes[]; };
 layout(std430, binding = BINDING_INVERSE_BIND) readonly buffer InverseBind { mat4 inverse_bind[]; };
 layout(std430, binding = BINDING_PALETTE) writeonly buffer Palette { mat4 palette[]; };
+#ifdef USE_BODIES
+// Each person's adapted skeleton: node rest translations minus the template's (xyz), and
+// inverse bind matrices; placement.w of the instance's extra: root-motion scale.
+layout(std430, binding = BINDING_BODY_NODES) readonly buffer BodyNodes { vec4 body_nodes[]; };
+layout(std430, binding = BINDING_BODY_INVERSE_BIND) readonly buffer BodyInverseBind {
+    mat4 body_inverse_bind[];
+};
+#endif
 
 uniform uint u_count;       // people in this dispatch
 uniform uint u_joints;      // skin joints J
@@ -54,15 +62,27 @@ void main() {
         vec3 tr = mix(k0.translation.xyz, k1.translation.xyz, a);
         if (m == root) {
             tr += loops * clip.stride.xyz;
+#ifdef USE_BODIES
+            // A resized body's root travels in proportion to its legs (no foot skating).
+            tr = clip.root_rest.xyz + inst.extra.y * (tr - clip.root_rest.xyz);
+#endif
             float lane = inst.extra.x;
             if (lane > 0.0) tr.z -= lane * floor(tr.z / lane);
         }
+#ifdef USE_BODIES
+        // The adapted skeleton: this body's rest offsets (template's + delta).
+        tr += body_nodes[i * uint(MAX_NODES) + uint(m)].xyz;
+#endif
         mat4 local = trs_to_mat4(tr, quat_nlerp(k0.rotation, k1.rotation, a),
                                  mix(k0.scale.xyz, k1.scale.xyz, a));
         int p = nodes[m].x;
         world[m] = p >= 0 ? world[p] * local : place * local;
     }
     for (uint j = 0u; j < u_joints; ++j) {
+#ifdef USE_BODIES
+        palette[i * u_joints + j] = world[nodes[j].y] * body_inverse_bind[i * u_joints + j];
+#else
         palette[i * u_joints + j] = world[nodes[j].y] * inverse_bind[j];
+#endif
     }
 }

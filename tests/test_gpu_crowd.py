@@ -45,7 +45,7 @@ def test_structs_match_std430_sizes():
     assert layout.VERTEX.dtype.itemsize == 64
     assert layout.INSTANCE.dtype.itemsize == 64
     assert layout.NODE_TRS.dtype.itemsize == 48
-    assert layout.CLIP_INFO.dtype.itemsize == 48
+    assert layout.CLIP_INFO.dtype.itemsize == 64
     assert "struct Instance {" in layout.glsl_header()
 
 
@@ -237,3 +237,4 @@ def test_each_persons_silhouette_matches_its_own_vertices():
         np.testing.assert_allclose([xs.min(), ys.min()], px[:, :2].min(axis=0), atol=2.0)
         np.testing.assert_allclose([xs.max() + 1, ys.max() + 1], px[:, :2].max(axis=0),
                                    atol=2.0)
+

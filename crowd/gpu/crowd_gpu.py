@@ -54,8 +54,13 @@ class CrowdGPU:
     """
 
     def __init__(self, template: Template, baked: BakedClips,
-                 ctx: moderngl.Context | None = None, max_block_bytes: int | None = None):
+                 ctx: moderngl.Context | None = None, max_block_bytes: int | None = None,
+                 model=None):
+        """model : a crowd.body.BodyModel of the template, to give every person its own body
+        (set_crowd then takes each person's adapted skeleton and coefficient row); None
+        draws everyone with the template's body."""
         self.ctx = ctx or context.headless()
+        self.model = model
         self.template = template
         self.baked = baked
         self.num_vertices = template.num_vertices
@@ -67,8 +72,13 @@ class CrowdGPU:
         per = self.align // math.gcd(self.align, 16)
         self.stride = -(-self.num_vertices // per) * per
         defines = {"MAX_NODES": self.num_nodes}
+        skin_defines: dict[str, object] = {}
+        if model is not None:
+            defines["USE_BODIES"] = 1
+            skin_defines = {"USE_DEFORM": 1, **deform_defines(model)}
+            self.coef_stride = int(skin_defines["COEF_STRIDE"])
         self.pose_prog = shaders.compute(self.ctx, "pose.comp", defines)
-        self.skin_prog = shaders.compute(self.ctx, "skin.comp")
+        self.skin_prog = shaders.compute(self.ctx, "skin.comp", skin_defines)
         self.cull_prog = shaders.compute(self.ctx, "cull.comp", {"LOD_MAX": LOD_MAX})
         self.draw_prog = shaders.program(self.ctx, "crowd.vert", "mesh.frag")
         self.root_joint = culling.root_joint(template)
@@ -83,6 +93,7 @@ class CrowdGPU:
         self._upload_template()
         self.count = 0
         self._people: list[moderngl.Buffer] = []
+        self._bodies: dict[str, moderngl.Buffer] = {}
 
     # -- set-up -------------------------------------------------------------------------------
 
@@ -106,25 +117,31 @@ class CrowdGPU:
         clips["timing"][:, 0] = b.rate
         clips["timing"][:, 1] = b.duration
         clips["stride"][:, :3] = b.stride
+        clips["root_rest"][:, :3] = b.root_rest
         nodes = np.zeros((max(self.num_nodes, self.num_joints), 4), np.int32)
         nodes[:self.num_nodes, 0] = t.node_parents
         nodes[:self.num_joints, 1] = t.skin_joints
         ibm = np.ascontiguousarray(np.swapaxes(t.inverse_bind, -1, -2))  # GLSL column-major
-        for name, data in (("VERTICES", v), ("CLIP_FRAMES", frames), ("CLIPS", clips),
-                           ("NODES", nodes), ("INVERSE_BIND", ibm)):
+        static = [("VERTICES", v), ("CLIP_FRAMES", frames), ("CLIPS", clips), ("NODES", nodes),
+                  ("INVERSE_BIND", ibm)]
+        if self.model is not None:
+            dv, axes = pack_deform_vertices(self.model)
+            static += [("DEFORM_VERTICES", dv), ("BONE_AXES", axes)]
+        for name, data in static:
             if data.nbytes > self.max_block:
                 raise ValueError(f"{t.name}: {name.lower()} need {data.nbytes} bytes, more than "
                                  f"one storage block may hold here ({self.max_block})")
-        self._static = {name: self.ctx.buffer(data.tobytes()) for name, data in
-                        (("VERTICES", v), ("CLIP_FRAMES", frames), ("CLIPS", clips),
-                         ("NODES", nodes), ("INVERSE_BIND", ibm))}
+        self._static = {name: self.ctx.buffer(data.tobytes()) for name, data in static}
 
     def _per_person_bytes(self) -> dict[str, int]:
         return {"INSTANCES": layout.INSTANCE.dtype.itemsize,
                 "PALETTE": 64 * self.num_joints,
                 "OUT_POSITIONS": 16 * self.stride,
                 "OUT_NORMALS": 16 * self.stride,
-                "COMMANDS": DRAW_COMMAND.itemsize}
+                "COMMANDS": DRAW_COMMAND.itemsize,
+                **({"COEFFICIENTS": 4 * self.coef_stride, "BODY_NODES": 16 * self.num_nodes,
+                    "BODY_INVERSE_BIND": 64 * self.num_joints} if self.model is not None
+                   else {})}
 
     def chunks(self) -> list[Chunk]:
         """Split the people so every per-person range of a chunk fits a storage block and
@@ -140,9 +157,18 @@ class CrowdGPU:
         size = max(step, size // step * step)
         return [Chunk(s, min(size, self.count - s)) for s in range(0, self.count, size)]
 
-    def set_crowd(self, crowd: Crowd, colors: np.ndarray | None = None) -> None:
-        """Upload N people (replacing any before) and size the per-person buffers."""
+    def set_crowd(self, crowd: Crowd, colors: np.ndarray | None = None,
+                  coefficients: np.ndarray | None = None) -> None:
+        """Upload N people (replacing any before) and size the per-person buffers.
+
+        With a body model: crowd carries each person's adapted skeleton (node_delta,
+        root_scale, inverse_bind) and coefficients (N, C) are their deformation rows
+        (crowd.body.coefficients)."""
         n = len(crowd)
+        if (self.model is not None) != crowd.has_bodies or \
+                (self.model is not None) != (coefficients is not None):
+            raise ValueError("a CrowdGPU with a body model needs people with bodies and their "
+                             "coefficients; one without takes neither")
         inst = layout.INSTANCE.zeros(n)
         inst["placement"][:, :3] = crowd.position
         inst["placement"][:, 3] = crowd.heading
@@ -150,6 +176,7 @@ class CrowdGPU:
         inst["timing"][:, 1] = crowd.speed
         inst["timing"][:, 2] = crowd.clip
         inst["extra"][:, 0] = crowd.lanes()
+        inst["extra"][:, 1] = crowd.root_scale if crowd.has_bodies else 1.0
         inst["color"][:, :3] = colors if colors is not None else 0.6
         inst["color"][:, 3] = 1.0
         for buf in self._people:
@@ -166,6 +193,18 @@ class CrowdGPU:
             buf.clear()
         self._people = [self.instances, self.palette, self.out_positions, self.out_normals,
                         self.commands]
+        self._bodies = {}
+        if self.model is not None:
+            coef = np.zeros((n, self.coef_stride), np.float32)
+            coef[:, :coefficients.shape[1]] = coefficients
+            delta = np.zeros((n, self.num_nodes, 4), np.float32)
+            delta[..., :3] = crowd.node_delta
+            ibm = np.ascontiguousarray(np.swapaxes(np.asarray(crowd.inverse_bind, np.float32),
+                                                   -1, -2))  # GLSL column-major
+            self._bodies = {"COEFFICIENTS": self.ctx.buffer(coef.tobytes()),
+                            "BODY_NODES": self.ctx.buffer(delta.tobytes()),
+                            "BODY_INVERSE_BIND": self.ctx.buffer(ibm.tobytes())}
+            self._people += list(self._bodies.values())
         color = (self.instances, "32x 4f 16x/i", "a_color")
         self.vao = self.ctx.vertex_array(
             self.draw_prog, [(self.out_positions, "4f", "a_position"),
@@ -183,7 +222,7 @@ class CrowdGPU:
         per = self._per_person_bytes()
         bufs = {"INSTANCES": self.instances, "PALETTE": self.palette,
                 "OUT_POSITIONS": self.out_positions, "OUT_NORMALS": self.out_normals,
-                "COMMANDS": self.commands}
+                "COMMANDS": self.commands, **self._bodies}
         for name in names:
             bufs[name].bind_to_storage_buffer(layout.BINDINGS[name], offset=chunk.start *
                                               per[name], size=chunk.count * per[name])
@@ -194,8 +233,9 @@ class CrowdGPU:
         prog = self.pose_prog
         prog["u_time"].value = float(time)
         prog["u_joints"].value = self.num_joints
+        bodies = ("BODY_NODES", "BODY_INVERSE_BIND") if self.model is not None else ()
         for chunk in self.chunks():
-            self._bind_chunk(chunk, "INSTANCES", "PALETTE")
+            self._bind_chunk(chunk, "INSTANCES", "PALETTE", *bodies)
             prog["u_count"].value = chunk.count
             prog.run(group_x=-(-chunk.count // POSE_GROUP))
         self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT)
@@ -204,12 +244,21 @@ class CrowdGPU:
         """Skin pass: every person's vertices and normals into the output buffers."""
         self._bind_static("VERTICES")
         prog = self.skin_prog
+        deform = ()
+        if self.model is not None:
+            self._bind_static("DEFORM_VERTICES", "BONE_AXES")
+            tr = self.model.trunk
+            prog["u_trunk_up"].value = tuple(float(x) for x in tr.up)
+            prog["u_trunk_left"].value = tuple(float(x) for x in tr.left)
+            prog["u_trunk_front"].value = tuple(float(x) for x in tr.front)
+            prog["u_trunk_slope"].value = tuple(float(x) for x in tr.slope)
+            deform = ("COEFFICIENTS",)
         prog["u_vertices"].value = self.num_vertices
         prog["u_stride"].value = self.stride
         prog["u_joints"].value = self.num_joints
         groups_x = -(-self.num_vertices // SKIN_GROUP)
         for chunk in self.chunks():
-            self._bind_chunk(chunk, "PALETTE", "OUT_POSITIONS", "OUT_NORMALS")
+            self._bind_chunk(chunk, "PALETTE", "OUT_POSITIONS", "OUT_NORMALS", *deform)
             prog["u_count"].value = chunk.count
             prog.run(group_x=groups_x, group_y=chunk.count)
         self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT
@@ -296,11 +345,46 @@ class CrowdGPU:
         return np.swapaxes(a, -1, -2).copy()
 
     def release(self) -> None:
-        self.indices.release()
-        self.vertex_colors.release()
-        for buf in [*self._people, *self._static.values()]:
+        for buf in [self.indices, self.vertex_colors, *self._people, *self._static.values()]:
             buf.release()
         self._people = []
+        self._static = {}
+
+
+def deform_defines(model) -> dict[str, int]:
+    """The coefficient layout of a crowd.body model as defines for common/deform.glsl."""
+    lay = model.layout
+    return {"COEF_DQ": lay.dq.start, "COEF_K": lay.k.start, "COEF_RADIAL": lay.radial.start,
+            "COEF_HEAD": lay.head, "COEF_ALPHA": lay.alpha.start, "COEF_BETA": lay.beta.start,
+            "COEF_LOWER": lay.lower.start, "COEF_CROSS": lay.cross.start,
+            "COEF_FLOOR": lay.floor, "KNOTS": lay.knots, "TRUNK_KNOTS": lay.trunk,
+            "COEF_STRIDE": -(-lay.size // 4) * 4}
+
+
+def pack_deform_vertices(model) -> tuple[np.ndarray, np.ndarray]:
+    """The body-independent deformation terms of every template vertex (crowd.body's
+    vertex_terms) as DeformVertex records, and the bones' axes (B, 4) float32."""
+    from ..body import vertex_terms
+
+    tm = vertex_terms(model, np.arange(model.template.num_vertices))
+    dv = layout.DEFORM_VERTEX.zeros(model.template.num_vertices)
+    dv["bone"] = tm.bone
+    dv["chain"] = tm.chain + 1
+    dv["knot"] = tm.lo
+    dv["head"] = tm.head
+    dv["d_s"][..., :3], dv["d_s"][..., 3] = tm.d, tm.s
+    dv["rho_ds"][..., :3], dv["rho_ds"][..., 3] = tm.rho, tm.ds
+    dv["grad_w"][..., :3], dv["grad_w"][..., 3] = tm.grad, tm.weight
+    dv["prof"][..., 0], dv["prof"][..., 1] = tm.sb, tm.dsb
+    dv["trunk_w"][:, :3], dv["trunk_w"][:, 3] = tm.gt, tm.wt
+    dv["huzt"] = np.stack([tm.h, tm.u, tm.z, tm.t], axis=1)
+    dv["trunk_knot"][:, 0] = tm.tlo
+    dv["trunk_prof"] = np.stack([tm.ts, tm.dts, tm.pi, tm.dpi], axis=1)
+    dv["blend"] = np.stack([tm.sig, tm.big_sig, tm.psi, tm.psi_h], axis=1)
+    dv["blend2"][:, 0], dv["blend2"][:, 1] = tm.psi_u, tm.psi_z
+    axes = np.zeros((model.bone_axis.shape[0], 4), np.float32)
+    axes[:, :3] = model.bone_axis
+    return dv, axes
 
 
 def pixels_per_radian(camera: Camera) -> float:

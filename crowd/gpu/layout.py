@@ -21,22 +21,35 @@ _GLSL = {
 }
 
 
+def _field(glsl: str) -> tuple[str, tuple[int, ...], str, str]:
+    """'vec4' or 'vec4[4]' -> (numpy base, numpy shape, GLSL type, GLSL array suffix)."""
+    base, _, count = glsl.partition("[")
+    np_base, shape = _GLSL[base]
+    if count:
+        n = int(count.rstrip("]"))
+        return np_base, (n, *shape), base, f"[{n}]"
+    return np_base, shape, base, ""
+
+
 class Struct:
-    """One std430 struct: `fields` is a list of (name, glsl type, comment)."""
+    """One std430 struct: `fields` is a list of (name, glsl type, comment); a type may be an
+    array of a 16-byte type ('vec4[4]'), whose std430 stride is 16 like numpy's."""
 
     def __init__(self, name: str, fields: list[tuple[str, str, str]]):
         self.name = name
         self.fields = fields
-        self.dtype = np.dtype([(f, *_GLSL[t]) for f, t, _ in fields])
-        size = sum(np.dtype(_GLSL[t][0]).itemsize * int(np.prod(_GLSL[t][1]))
-                   for _, t, _ in fields)
+        parts = [(f, *_field(t)) for f, t, _ in fields]
+        self.dtype = np.dtype([(f, b, shape) for f, b, shape, _, _ in parts])
+        size = sum(np.dtype(b).itemsize * int(np.prod(shape)) for _, b, shape, _, _ in parts)
         assert self.dtype.itemsize == size and size % 16 == 0, (name, self.dtype.itemsize)
+        self._glsl = [(f, base, arr, c) for (f, _, _, base, arr), (_, _, c) in
+                      zip(parts, fields, strict=True)]
 
     def zeros(self, n: int) -> np.ndarray:
         return np.zeros(n, dtype=self.dtype)
 
     def glsl(self) -> str:
-        body = "\n".join(f"    {t} {f};  // {c}" for f, t, c in self.fields)
+        body = "\n".join(f"    {t} {f}{a};  // {c}" for f, t, a, c in self._glsl)
         return f"struct {self.name} {{\n{body}\n}};"
 
 
@@ -53,7 +66,8 @@ INSTANCE = Struct("Instance", [
     ("placement", "vec4", "xyz: floor position of the root (m), w: heading about +Y (rad)"),
     ("timing", "vec4", "x: phase (s), y: playback speed (1 = clip rate), z: clip index, w: 0"),
     ("color", "vec4", "rgb: linear albedo, a: 1"),
-    ("extra", "vec4", "x: lane length (m; > 0 wraps forward travel), yzw: 0"),
+    ("extra", "vec4", "x: lane length (m; > 0 wraps forward travel), y: root-motion scale "
+                       "(the body's leg ratio; 1 for the template), zw: 0"),
 ])
 
 # Baked clip frame of one node: local translation, rotation, scale.
@@ -69,9 +83,29 @@ CLIP_INFO = Struct("ClipInfo", [
                          "(0: none), w: 0"),
     ("timing", "vec4", "x: frames per second, y: duration (s), z, w: 0"),
     ("stride", "vec4", "xyz: root translation gained per loop (m), w: 0"),
+    ("root_rest", "vec4", "xyz: the root-motion node's template rest translation, w: 0"),
 ])
 
-STRUCTS = (VERTEX, INSTANCE, NODE_TRS, CLIP_INFO)
+# The body-independent terms of the size deformation of one template vertex (crowd.body's
+# vertex_terms), four influences (deformation bones) and the trunk field. Twin: crowd.body.
+DEFORM_VERTEX = Struct("DeformVertex", [
+    ("bone", "uvec4", "deformation bone of each influence"),
+    ("chain", "uvec4", "limb chain + 1 of each influence (0: none)"),
+    ("knot", "uvec4", "limb profile interval of each influence"),
+    ("head", "uvec4", "1 where the influence is the head bone"),
+    ("d_s", "vec4[4]", "xyz: p - bone joint, w: length clamp s(x)"),
+    ("rho_ds", "vec4[4]", "xyz: radial offset from the bone axis, w: s'(x)"),
+    ("grad_w", "vec4[4]", "xyz: weight gradient (1/m), w: weight"),
+    ("prof", "vec4[4]", "x: limb profile weight of the upper knot, y: its d/dx, zw: 0"),
+    ("trunk_w", "vec4", "xyz: trunk weight gradient, w: trunk weight"),
+    ("huzt", "vec4", "trunk coordinates h, u, z and t = z - z_crotch"),
+    ("trunk_knot", "uvec4", "x: trunk profile interval"),
+    ("trunk_prof", "vec4", "trunk profile weight, its d/dh, lower-torso profile pi, d pi/dh"),
+    ("blend", "vec4", "sigma(t), Sigma(t), crotch weight psi, d psi/dh"),
+    ("blend2", "vec4", "d psi/du, d psi/dz, 0, 0"),
+])
+
+STRUCTS = (VERTEX, INSTANCE, NODE_TRS, CLIP_INFO, DEFORM_VERTEX)
 
 BINDINGS = {
     "VERTICES": 0,
@@ -85,6 +119,11 @@ BINDINGS = {
     "OUT_NORMALS": 8,
     "COMMANDS": 9,
     "VERTEX_COLORS": 10,
+    "DEFORM_VERTICES": 11,
+    "BONE_AXES": 12,
+    "COEFFICIENTS": 13,
+    "BODY_NODES": 14,
+    "BODY_INVERSE_BIND": 15,
 }
 
 
