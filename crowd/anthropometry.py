@@ -316,7 +316,8 @@ def write_csv(path: str | Path, pop: Population) -> Path:
 
 
 def plot_population(path: str | Path, pop: Population,
-                    models: dict[str, CopulaModel] | None = None) -> Path:
+                    models: dict[str, CopulaModel] | None = None,
+                    title: str | None = None) -> Path:
     """Histograms of the samples (bars) over the survey's distribution (line) for every key,
     one panel each, per sex present; written atomically as PNG. Needs matplotlib."""
     try:
@@ -367,8 +368,8 @@ def plot_population(path: str | Path, pop: Population,
     for ax in list(axes.flat)[len(keys):]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=7)
-    fig.suptitle(f"{len(pop.sex)} sampled people ({pop.source}) over the survey's distribution",
-                 fontsize=11)
+    fig.suptitle(title or f"{len(pop.sex)} sampled people ({pop.source}) over the survey's "
+                 "distribution", fontsize=11)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
