@@ -10,7 +10,8 @@ animated body:
    smooth minimums), whose girths are calibrated on slices of the field to the survey means;
 3. a closed manifold mesh of it (`crowd.surface`: surface nets, projection onto the field,
    tangential relaxation);
-4. skin weights from distances to the bones, restricted per body region, smoothed over the mesh;
+4. skin weights from distances to the bones, restricted per body region, smoothed over the mesh,
+   with a rig-like falloff at the shoulders: the torso below them follows the spine alone;
 5. looping `walk` (with forward root motion and an arm swing opposite to the legs) and `idle`
    clips, in which the arms hang near the body, clear of torso and thighs (`ARM_HANG`).
 
@@ -583,7 +584,8 @@ def skin_weights(positions: np.ndarray, triangles: np.ndarray, region: np.ndarra
     Laplacian smoothing over the mesh blends them across joints and regions. A side's joints
     then fade out over the 2 cm about the midline (x = 0), so a vertex more than 1 cm into the
     body's right never follows a left joint, without a step in the weights at the crotch.
-    The four largest weights are kept and renormalised.
+    At the shoulders the arm and clavicle weights are then re-cut (`_shoulder_falloff`) so the
+    torso below them follows the spine. The four largest weights are kept and renormalised.
     """
     a, b = _bone_segments(skel)
     ab = b - a                                                     # (J, 3)
@@ -598,6 +600,7 @@ def skin_weights(positions: np.ndarray, triangles: np.ndarray, region: np.ndarra
     w /= w.sum(axis=1, keepdims=True)
     for _ in range(smooth_iterations):
         w = 0.5 * w + 0.5 * surface.vertex_neighbour_mean(w, triangles)
+    w = _shoulder_falloff(positions, w, skel)
     side = np.array([1.0 if n.endswith("_l") else -1.0 if n.endswith("_r") else 0.0
                      for n in JOINT_NAMES])
     ramp = np.clip((positions[:, :1] * side + 0.01) / 0.02, 0.0, 1.0)   # (V, J)
@@ -608,6 +611,85 @@ def skin_weights(positions: np.ndarray, triangles: np.ndarray, region: np.ndarra
     if np.any(total <= 0):
         raise ValueError("skin_weights: a vertex lost every influence to the side fade")
     return top.astype(np.uint16), (tw / total).astype(np.float32)
+
+
+# The shoulder seam (see `_shoulder_falloff`); lengths in metres, in the A-pose bind, measured
+# from the shoulder (upper-arm) joint: qx outward, qy up, qz forward.
+SEAM_X = 0.014          # the seam: the vertical plane qx = SEAM_X, 2 mm outside the torso's side
+SEAM_ARM = 0.9          # upper-arm share just outside the seam where it is a crease
+SEAM_BAND = 0.03        # ... rising to 1 over this much farther out
+SOFT_BAND = 0.05        # where the seam is soft: the arm's share ramps 0 -> 1 over this, centred
+CREASE_BELOW = -0.10    # the armpit: at and below this height the seam is a crease all round
+BACK_CREASE_TOP = -0.02  # on the back (qz < 0) the crease rises to this height
+FREE_ABOVE = (-0.015, 0.015)  # from the first height to the second the smoothed weights return
+SEAM_REACH = 0.3        # below qy = -SEAM_REACH (the elbow) the weights are left alone
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    """Hermite 0 -> 1 over x in [0, 1], clamped outside; any shape."""
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _shoulder_falloff(positions: np.ndarray, w: np.ndarray, skel: Skeleton) -> np.ndarray:
+    """Smoothed weights (V, J) -> the same with a rig-like falloff at each shoulder.
+
+    positions : (V, 3) the A-pose bind; w : (V, J) float64, rows summing to 1. Returns (V, J).
+
+    Below the shoulder joint the torso (chest, back and sides, down from the armpit) follows
+    the spine alone: no upper arm and no clavicle weight medial of the seam, the vertical plane
+    SEAM_X outside the joint, which just clears the torso's side under the armpit. So raising
+    the arms (the T-pose: clavicles 10 degrees, upper arms 35 more) leaves the torso where it
+    was and the T-pose body measures as the A-pose one. Outside the seam the arm's share
+    (upper arm, forearm, hand) is set:
+
+    * in the armpit (qy <= CREASE_BELOW) and up the back of the shoulder to BACK_CREASE_TOP, a
+      crease: 0 inside, SEAM_ARM just outside, 1 over SEAM_BAND. The posterior fold is where
+      the back width is taped, and a vertex there that moved with a partial arm weight would
+      change it; a real rig's armpit crease is about as narrow;
+    * elsewhere below the joint (the front of the shoulder, the deltoid), a smooth ramp over
+      SOFT_BAND across the seam, the clavicle fading out with it on the torso side;
+    * from FREE_ABOVE on up (the top of the shoulder) the smoothed distance weights, whose wide
+      deltoid-to-clavicle blend lets the shoulder top round over when the arm rises.
+
+    What the arm and clavicle lose goes to the spine weights the vertex already has (spine_3
+    where it had none).
+    """
+    w = w.copy()
+    spine_3 = J["spine_3"]
+    for side, sign in (("_l", 1.0), ("_r", -1.0)):
+        joint = skel.positions[J["upper_arm" + side]]
+        qx = sign * (positions[:, 0] - joint[0])                                 # (V,) outward
+        qy, qz = positions[:, 1] - joint[1], positions[:, 2] - joint[2]
+        arm = [J[k + side] for k in ("upper_arm", "forearm", "hand")]
+        clav = J["clavicle" + side]
+        s = qx - SEAM_X
+        crease = np.where(s >= 0, SEAM_ARM + (1 - SEAM_ARM) * _smoothstep(s / SEAM_BAND), 0.0)
+        soft = _smoothstep(s / SOFT_BAND + 0.5)
+        back = 1 - _smoothstep((qz + 0.02) / 0.04)                 # 1 behind, 0 in front
+        eta = np.clip(back * (1 - _smoothstep((qy - BACK_CREASE_TOP) / 0.01))
+                      + 1 - _smoothstep((qy - CREASE_BELOW) / 0.02), 0.0, 1.0)
+        lo, hi = FREE_ABOVE
+        sigma = np.where(qy > -SEAM_REACH, 1.0 - _smoothstep((qy - lo) / (hi - lo)), 0.0)
+        a = w[:, arm].sum(axis=1)
+        target = (1 - sigma) * a + sigma * (eta * crease + (1 - eta) * soft)   # arm's share
+        # The arm's joints to `target` (in their proportions), the others to 1 - target.
+        rest = np.ones(w.shape[1], dtype=bool)
+        rest[arm] = False
+        r = w[:, rest].sum(axis=1)
+        w[:, rest] *= np.where(r > 1e-9, (1 - target) / np.maximum(r, 1e-9), 0.0)[:, None]
+        w[:, spine_3] += np.where(r > 1e-9, 0.0, 1 - target)
+        w[:, arm] *= np.where(a > 1e-9, target / np.maximum(a, 1e-9), 0.0)[:, None]
+        w[:, arm[0]] += np.where(a > 1e-9, 0.0, target)
+        # The clavicle leaves the torso side: its weight goes to the vertex's spine joints.
+        c_keep = 1 - sigma * (eta * (s < 0) + (1 - eta) * (1 - soft))
+        lost = w[:, clav] * (1 - c_keep)
+        w[:, clav] -= lost
+        spine = [J[k] for k in ("pelvis", "spine_1", "spine_2", "spine_3", "neck")]
+        held = w[:, spine].sum(axis=1)
+        w[:, spine] *= np.where(held > 1e-9, 1 + lost / np.maximum(held, 1e-9), 1.0)[:, None]
+        w[:, spine_3] += np.where(held > 1e-9, 0.0, lost)
+    return w
 
 
 # --------------------------------------------------------------------------- posing

@@ -250,6 +250,33 @@ def test_a_and_t_pose_are_the_same_body(sex, committed):
     np.testing.assert_allclose(a.positions[legs], t.positions[legs], atol=1e-6)
 
 
+@pytest.mark.parametrize("sex", mannequin.SEXES)
+def test_raising_the_arms_leaves_the_torso_below_the_shoulders(sex, committed):
+    """The torso (chest, back, sides) from the armpit down follows the spine alone, so the
+    T-pose moves none of it; the blend to the upper arm is a narrow band at the seam outside
+    the torso's side, and the upper arm still takes the skin just past it."""
+    a, t = committed[(sex, "a")], committed[(sex, "t")]
+    names = np.array(a.joint_names())
+    jp = joint_positions(a)
+    shoulder = jp[names.tolist().index("upper_arm_l")]
+    q = a.positions.astype(np.float64)
+    q[:, 0] = np.abs(q[:, 0])                             # both sides as the left one
+    q -= shoulder
+    jn = names[a.joints]
+    arm_or_clavicle = np.logical_or.reduce([np.char.startswith(jn, p) for p in
+                                            ("upper_arm", "forearm", "hand", "clavicle")])
+    moving = (a.weights * arm_or_clavicle).sum(axis=1)
+    torso = (q[:, 0] < mannequin.SEAM_X) & (q[:, 1] < mannequin.CREASE_BELOW) & (q[:, 1] > -0.5)
+    assert torso.sum() > 2000
+    assert moving[torso].max() < 1e-6
+    moved = np.linalg.norm(t.positions - a.positions, axis=1)
+    assert moved[torso].max() < 1e-6                      # metres
+    # Just outside the seam at the armpit, the upper arm holds the skin.
+    past = ((q[:, 0] > mannequin.SEAM_X + mannequin.SEAM_BAND) & (q[:, 1] < -0.06)
+            & (q[:, 1] > -0.2))
+    assert past.sum() > 100 and moving[past].min() > 0.99
+
+
 @pytest.mark.parametrize("key", CASES, ids=lambda k: "-".join(k))
 def test_clips_loop(key, committed):
     t = committed[key]

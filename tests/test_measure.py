@@ -390,21 +390,22 @@ def _girth_points(m, prog, p: np.ndarray) -> np.ndarray:
 def test_a_and_t_pose_bindings_measure_alike(sex):
     """The same body bound in A-pose and in T-pose: every measurement within 1 %.
 
-    The shipped T-pose mannequin is the A-pose mesh posed by skinning, so where skinning moves
-    the surface itself the two bodies differ, whatever measures them; that is detected by
-    measuring the T-pose vertices with the A-pose template's own proxies, and reported.
+    The shipped T-pose mannequin is the A-pose mesh posed by skinning, so where skinning moved
+    the surface itself the two bodies would differ, whatever measures them. The mannequin's
+    torso below the shoulders follows the spine alone, so measuring the T-pose vertices with
+    the A-pose template's own proxies gives the A-pose values too (within 1 %), except the
+    upper arm's length, whose shoulder anchor is a ring of skin round the joint, and the skin
+    there does move when the arm rises.
     """
     ta, a = _analysed(SCENES / f"mannequin_{sex}.glb")
     tt, t = _analysed(SCENES / f"mannequin_{sex}_tpose.glb")
-    same_surface = np.abs(a.measure(tt.positions.astype(np.float64)) / a.values - 1) < 0.01
     rel = t.values / a.values - 1
-    bad = [(k, f"{100 * r:+.2f}%") for k, r, s in zip(KEYS, rel, same_surface, strict=True)
-           if s and abs(r) >= 0.01]
+    bad = [(k, f"{100 * r:+.2f}%") for k, r in zip(KEYS, rel, strict=True) if abs(r) >= 0.01]
     assert not bad, bad
-    moved = [k for k, s in zip(KEYS, same_surface, strict=True) if not s]
-    if moved:
-        pytest.xfail(f"mannequin_{sex}_tpose's surface is not the A-pose body's at {moved} "
-                     "(its skinning moves the torso there with the arms)")
+    same = a.measure(tt.positions.astype(np.float64)) / a.values - 1
+    moved = [(k, f"{100 * r:+.2f}%") for k, r in zip(KEYS, same, strict=True)
+             if abs(r) >= 0.01 and k != "upper_arm_length"]
+    assert not moved, f"mannequin_{sex}_tpose's surface is not the A-pose body's: {moved}"
 
 
 def _ansur_ranges(sex: str) -> dict[str, tuple[float, float]]:
