@@ -1,0 +1,474 @@
+"""Body parameters from target measurements (paper §3.5.2), vectorised over N bodies.
+
+`fit(template, targets)` finds, for each of N bodies, the 21 multipliers of `crowd.body.PARAMS`
+whose deformed body measures the targets. Like the paper it works on the proxies only: it
+deforms just the few thousand template vertices the Table-1 proxies read
+(`Measurer.vertices`), never a whole mesh, and measures them with the template's own proxies.
+Keys left out of the targets are held at the template's own values, so asking for a waist
+changes the waist and nothing else a tape would notice.
+
+The solver replaces the paper's one-multiplier-at-a-time binary search (which cannot account
+for landmarks that move one another: a longer thigh moves the hip and thigh slices, a deeper
+belly lengthens the crotch curve) by a joint, equally robust and much faster one, on log
+multipliers against log measurements (girths are exactly linear there, lengths nearly):
+
+1. Several bodies start from the solution for the targets' geometric mean (Newton with
+   exact Jacobians by central differences, one body); one body starts from the template.
+2. Per body, Levenberg-Marquardt steps on a Jacobian started at the exact one there and
+   improved by Broyden's rank-one update after every step (`_levenberg_broyden`); each
+   multiplier stays within its bounds (the paper's [0.1, 10]; bones within [0.5, 2]).
+3. Bodies leave the iteration once every key is within TOL_MM, or when they stop improving;
+   each iteration costs one deformation of the active bodies' proxies (a matrix product with
+   the proxies' basis) and one measurement.
+
+Targets are validated first: unknown keys, NaN and values <= 0 raise FitError naming the keys
+and bodies, and so do contradictions (an inside leg at or above the waist height, ...) and
+bodies the solver cannot reach within ACCURACY_MM (a multiplier would leave [0.1, 10], or two
+keys that one template cannot set independently), unless best_effort, which returns the
+nearest bodies found with their per-key residuals instead.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .body import KEY_PARAM, PARAM_ID, PARAMS, BodyModel, build_model, coefficients
+from .errors import CrowdError
+from .landmarks import KEYS, LANDMARKS
+from .template import Template
+
+MULTIPLIER_RANGE = (0.1, 10.0)  # §3.5.2: "the multiplier value varies between [0.1, 10]"
+# Bones are kept between half and twice their length: a bone the targets would shrink to a
+# tenth (which the paper's range allows) folds the skin round it, and no body in ANSUR II
+# needs it; its key is then reported as unreachable.
+LENGTH_RANGE = (0.5, 2.0)
+ACCURACY_MM = 1.0    # a fit is accepted when every key is this close to its target
+TOL_MM = 0.01        # the solver stops a body when every key is this close
+MAX_STEP = 0.4      # largest change of any log multiplier in one step (a factor of 1.5)
+MAX_ITERATIONS = 40
+MEAN_NEWTON = 6      # Newton iterations for the targets' mean body (converges in 4-5)
+STALL = 0.02         # a body stops when |r| fell by less than this fraction ...
+STALL_STEPS = 4      # ... over this many steps (it cannot get closer: unreachable targets)
+MU_START = 1e-6     # Levenberg-Marquardt damping, relative to diag(J^T J): its floor ...
+MU_DOWN, MU_UP = 0.2, 8.0   # ... its change after a step that helped / did not ...
+MU_MAX = 1e4        # ... and where a body gives up
+DIFF_STEP = 1e-4     # log-multiplier step of the central differences
+RANGE_SLACK = 0.25   # a linear estimate of a multiplier this far past its bounds is out of
+# range (the estimate is only first order: nearer the bounds the solver decides)
+KEY_ID = {k: i for i, k in enumerate(KEYS)}
+# Key param column order: row i of the Jacobian is key i, column j is the multiplier of key j.
+_COLUMN = np.array([PARAM_ID[KEY_PARAM[k]] for k in KEYS])
+# (2, 21) lower and upper bound of each key's multiplier.
+_BOUNDS = np.array([LENGTH_RANGE if KEY_PARAM[k].endswith("_length") else MULTIPLIER_RANGE
+                    for k in KEYS]).T
+
+# ANSUR II public data, beside the repository (see ../shared/data/ansur2/SOURCE.txt).
+ANSUR2_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "ansur2"
+ANSUR2_FILES = {"female": "ANSUR II FEMALE Public.csv", "male": "ANSUR II MALE Public.csv"}
+
+
+class FitError(CrowdError, ValueError):
+    """Targets that cannot be fitted: `keys` names the measurements concerned."""
+
+    def __init__(self, message: str, keys: list[str] | tuple[str, ...] = ()):
+        self.keys = tuple(keys)
+        super().__init__(message)
+
+
+@dataclass
+class Fit:
+    """The fitted bodies.
+
+    params : (N, P) float64 multipliers in `crowd.body.PARAMS` order.
+    target : (N, 21) float64 mm, the targets (the template's values where not requested).
+    achieved : (N, 21) float64 mm measured on the fitted bodies' proxies.
+    requested : (21,) bool, the keys the caller asked for.
+    converged : (N,) bool, every key within ACCURACY_MM (always true unless best_effort).
+    iterations : solver iterations of the slowest body.
+    """
+
+    params: np.ndarray
+    target: np.ndarray
+    achieved: np.ndarray
+    requested: np.ndarray
+    converged: np.ndarray
+    iterations: int
+
+    @property
+    def residual(self) -> np.ndarray:
+        """(N, 21) achieved - target, mm."""
+        return self.achieved - self.target
+
+    def measurements(self, i: int = 0) -> dict[str, dict[str, float | bool]]:
+        """Body i per key: target, achieved, error (mm) and whether it was requested."""
+        return {k: {"target": float(self.target[i, j]), "achieved": float(self.achieved[i, j]),
+                    "error": float(self.achieved[i, j] - self.target[i, j]),
+                    "requested": bool(self.requested[j])} for j, k in enumerate(KEYS)}
+
+
+def _model(template_or_model: Template | BodyModel) -> BodyModel:
+    if isinstance(template_or_model, BodyModel):
+        return template_or_model
+    return build_model(template_or_model)
+
+
+def _bodies(ids: np.ndarray) -> str:
+    ids = np.nonzero(ids)[0]
+    more = f" (and {ids.size - 5} more)" if ids.size > 5 else ""
+    return "body " + ", ".join(str(int(i)) for i in ids[:5]) + more
+
+
+def full_targets(model: BodyModel, targets: Mapping[str, object], contradictions: bool = True
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Validate `targets` {key: mm or (N,) mm} and complete them with the template's values.
+
+    Returns target (N, 21) float64 and requested (21,) bool. FitError names unknown keys,
+    keys with NaN, infinite or non-positive values, keys whose arrays disagree in length, and
+    (with contradictions) contradictory keys (held template values are named as such).
+    """
+    if not isinstance(targets, Mapping) or not targets:
+        raise FitError("targets must be a non-empty mapping {key: mm}; keys: "
+                       + ", ".join(KEYS))
+    unknown = [k for k in targets if k not in KEY_ID]
+    if unknown:
+        raise FitError(f"unknown measurement key(s) {', '.join(map(repr, unknown))}; keys: "
+                       + ", ".join(KEYS), unknown)
+    cols = {}
+    for k, v in targets.items():
+        try:
+            a = np.atleast_1d(np.asarray(v, dtype=np.float64))
+        except (TypeError, ValueError):
+            raise FitError(f"{k}: target must be a number of mm (or an array of them), got "
+                           f"{v!r}", [k]) from None
+        if a.ndim != 1:
+            raise FitError(f"{k}: target must be a number or a (N,) array, got shape "
+                           f"{a.shape}", [k])
+        cols[k] = a
+    sizes = {a.shape[0] for a in cols.values()} - {1}
+    if len(sizes) > 1:
+        raise FitError("target arrays disagree in length: " + ", ".join(
+            f"{k} {a.shape[0]}" for k, a in cols.items()), list(cols))
+    n = sizes.pop() if sizes else 1
+    bad = [k for k, a in cols.items() if not (np.isfinite(a) & (a > 0)).all()]
+    if bad:
+        detail = "; ".join(f"{k}: {_bodies(~(np.isfinite(cols[k]) & (cols[k] > 0)))}"
+                           for k in bad)
+        raise FitError(f"targets must be finite and > 0 mm: {detail}", bad)
+    target = np.repeat(model.measurer.values[None].astype(np.float64), n, axis=0)
+    requested = np.zeros(len(KEYS), dtype=bool)
+    for k, a in cols.items():
+        target[:, KEY_ID[k]] = a
+        requested[KEY_ID[k]] = True
+    if contradictions:
+        _check_consistent(target, requested)
+    return target, requested
+
+
+def _check_consistent(target: np.ndarray, requested: np.ndarray) -> None:
+    """FitError for targets no body can have: each rule is geometric, not statistical."""
+    def col(k: str) -> np.ndarray:
+        return target[:, KEY_ID[k]]
+
+    def name(k: str) -> str:
+        return k if requested[KEY_ID[k]] else f"{k} (the template's, not requested)"
+
+    crotch_rise = col("waist_height") - col("inside_leg")
+    rules = [
+        # (keys, bodies violating, why)
+        (("inside_leg", "waist_height"), col("inside_leg") >= col("waist_height"),
+         "the crotch must lie below the waist"),
+        (("waist_knee_length", "waist_height"), col("waist_knee_length") >= col("waist_height"),
+         "the knee must lie above the floor"),
+        (("waist_height", "body_height"), col("waist_height") >= col("body_height"),
+         "the waist must lie below the top of the head"),
+        (("scye_length", "back_length"), col("scye_length") >= col("back_length"),
+         "the top spine joint lies above the waist, so the back's waist-to-neck length "
+         "exceeds the scye"),
+        (("chest_width", "chest_girth"), 2.0 * col("chest_width") >= col("chest_girth"),
+         "a girth is at least twice the breadth of its slice"),
+        (("front_lower_torso", "waist_height", "inside_leg"),
+         col("front_lower_torso") <= crotch_rise,
+         "the front crotch curve spans at least the rise from crotch to waist "
+         "(waist_height - inside_leg)"),
+        (("back_lower_torso", "waist_height", "inside_leg"),
+         col("back_lower_torso") <= crotch_rise,
+         "the back crotch curve spans at least the rise from crotch to waist "
+         "(waist_height - inside_leg)"),
+    ]
+    for keys, bad, why in rules:
+        if bad.any() and any(requested[KEY_ID[k]] for k in keys):
+            raise FitError(f"contradictory targets {', '.join(name(k) for k in keys)} "
+                           f"({_bodies(bad)}): {why}", list(keys))
+
+
+class _Proxies:
+    """The fit's evaluator: multipliers (N, P) -> measurements (N, 21) mm on the proxies, with
+    tape (hull) or polygon girths."""
+
+    def __init__(self, model: BodyModel, dtype=np.float32):
+        m = model.measurer
+        self.model = model
+        self.measurer = m
+        self.dtype = dtype
+        basis = model.basis(m.vertices)                                        # (C, U, 3)
+        live = np.abs(basis).reshape(basis.shape[0], -1).max(axis=1) > 0
+        self.live = np.nonzero(live)[0]         # coefficients that move any proxy vertex
+        self.basis = basis[live].reshape(live.sum(), -1).astype(dtype)
+        self.base = model.template.positions[m.vertices].astype(dtype)
+
+    def __call__(self, params: np.ndarray, girth: str = "hull") -> np.ndarray:
+        coef = coefficients(self.model, params)[:, self.live].astype(self.dtype)
+        disp = (coef @ self.basis).reshape(params.shape[0], *self.base.shape)
+        return self.measurer.measure_proxies(disp + self.base, girth=girth)
+
+
+def _measure(ev: _Proxies, x: np.ndarray, girth: str = "hull") -> np.ndarray:
+    """Log multipliers x (N, 21) in KEYS order -> measurements (N, 21) mm."""
+    p = np.ones((x.shape[0], len(PARAMS)))
+    p[:, _COLUMN] = np.exp(x)
+    return ev(p, girth)
+
+
+def _jacobian(ev: _Proxies, x: np.ndarray) -> np.ndarray:
+    """(N, 21, 21) d log measurement_i / d log multiplier_j at x (N, 21), by central
+    differences."""
+    n, k = x.shape
+    xs = np.repeat(x[:, None, :], 2 * k, axis=1)
+    for j in range(k):
+        xs[:, 2 * j, j] += DIFF_STEP
+        xs[:, 2 * j + 1, j] -= DIFF_STEP
+    v = np.log(_measure(ev, xs.reshape(-1, k))).reshape(n, 2 * k, k)
+    return np.swapaxes((v[:, 0::2] - v[:, 1::2]) / (2.0 * DIFF_STEP), 1, 2)
+
+
+def template_jacobian(model: BodyModel) -> np.ndarray:
+    """(21, 21) d log measurement_i / d log multiplier of key j at the template (cached on the
+    model)."""
+    if "fit_jacobian" not in model.cache:
+        model.cache["fit_jacobian"] = _jacobian(_Proxies(model, np.float64),
+                                                np.zeros((1, len(KEYS))))[0]
+    return model.cache["fit_jacobian"]
+
+
+def _linear_reach(model: BodyModel, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The multipliers (N, 21) a linear model at the template predicts for targets (N, 21),
+    log x = J0^-1 log(target / template), and the targets that model reaches with those
+    multipliers clipped to their bounds (equal to `target` where none is clipped)."""
+    j0 = template_jacobian(model)
+    base = model.measurer.values[None]
+    x = np.log(target / base) @ np.linalg.pinv(j0).T
+    lo, hi = np.log(_BOUNDS)
+    clipped = np.clip(x, lo, hi)
+    aim = np.where((clipped == x).all(axis=1, keepdims=True), target,
+                   base * np.exp(clipped @ j0.T))
+    return np.exp(x), aim
+
+
+def _newton(ev: _Proxies, x: np.ndarray, goal: np.ndarray, iterations: int) -> np.ndarray:
+    """Newton with exact (difference) Jacobians for one body: x (1, 21) log multipliers,
+    goal (1, 21) log targets. Returns the last x."""
+    for _ in range(iterations):
+        f = np.log(_measure(ev, x)) - goal
+        if np.abs(f).max() < 1e-9:
+            break
+        step = -np.linalg.lstsq(_jacobian(ev, x)[0], f[0], rcond=None)[0]
+        x = x + step * min(1.0, MAX_STEP / max(np.abs(step).max(), 1e-300))
+    return x
+
+
+def _levenberg_broyden(f, x: np.ndarray, jac: np.ndarray, j0: np.ndarray,
+                       scale_mm: np.ndarray, tol: float, max_iter: int
+                       ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Levenberg-Marquardt steps on Broyden-updated Jacobians, per body: f(x, rows) (n, 21)
+    log residuals of the bodies `rows`.
+
+    jac (N, 21, 21) Jacobians, updated by Broyden's rank-one formula after every step; the
+    step solves (J^T J + mu D) s = -J^T r, D = diag(J^T J), with mu shrunk after a step that
+    reduced |r| and grown (the step refused, J reset to j0 after two refusals in a row)
+    after one that did not. Reachable targets see Newton's steps (mu -> 0) and converge
+    superlinearly; unreachable ones end in a least-squares compromise, where keys that can
+    still be met are met instead of being dragged along. A body stops when every
+    |r| * scale_mm <= tol (mm), when it stagnates (|r| fell by under STALL in STALL_STEPS
+    steps) or when mu exceeds MU_MAX. Returns x, the residuals and the iterations run.
+    """
+    n, k = x.shape
+    lo, hi = np.log(_BOUNDS)
+    r = f(x, np.arange(n))
+    mu = np.full(n, MU_START)
+    refused = np.zeros(n, dtype=np.int64)
+    history = np.repeat(np.linalg.norm(r, axis=1)[:, None], STALL_STEPS, axis=1)
+    active = np.nonzero((np.abs(r) * scale_mm).max(axis=1) > tol)[0]
+    eye = np.eye(k)
+    it = 0
+    while active.size and it < max_iter:
+        it += 1
+        ra, ja = r[active], jac[active]
+        jtj = np.einsum("nki,nkj->nij", ja, ja)
+        damp = mu[active, None, None] * (np.diagonal(jtj, axis1=1, axis2=2)[:, None, :]
+                                         * eye + 1e-12 * eye)
+        step = -np.linalg.solve(jtj + damp, np.einsum("nki,nk->ni", ja, ra)[..., None])[..., 0]
+        big = np.abs(step).max(axis=1, keepdims=True)
+        step *= np.minimum(1.0, MAX_STEP / np.maximum(big, 1e-300))
+        xa = np.clip(x[active] + step, lo, hi)
+        step = xa - x[active]
+        ra_new = f(xa, active)
+        better = np.linalg.norm(ra_new, axis=1) < np.linalg.norm(ra, axis=1)
+        # Broyden: J += (y - J s) s^T / s^T s, from every step taken or refused.
+        ss = np.einsum("ni,ni->n", step, step)
+        live = ss > 1e-24
+        y = ra_new - ra - np.einsum("nij,nj->ni", ja, step)
+        ja = ja + np.where(live, 1.0 / np.where(live, ss, 1.0), 0.0)[:, None, None] * (
+            y[:, :, None] * step[:, None, :])
+        refused[active] = np.where(better, 0, refused[active] + 1)
+        jac[active] = np.where((refused[active] >= 2)[:, None, None], j0[None], ja)
+        x[active] = np.where(better[:, None], xa, x[active])
+        r[active] = np.where(better[:, None], ra_new, ra)
+        mu[active] = np.where(better, np.maximum(mu[active] * MU_DOWN, MU_START),
+                              mu[active] * MU_UP)
+        best = np.linalg.norm(r[active], axis=1)
+        stalled = (best > (1.0 - STALL) * history[active, 0]) & (it >= STALL_STEPS)
+        history[active] = np.concatenate([history[active, 1:], best[:, None]], axis=1)
+        done = (np.abs(r[active]) * scale_mm[active]).max(axis=1) <= tol
+        active = active[~done & ~stalled & (mu[active] < MU_MAX)]
+    return x, r, it
+
+
+def _solve(model: BodyModel, target: np.ndarray, tol: float, max_iter: int
+           ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Multipliers (N, P) for targets (N, 21) mm, their measurements (N, 21) mm (float32
+    proxies: about 0.1 um from float64) and the iterations run.
+
+    Works on log multipliers against log measurements, where girths are exactly linear in
+    their multipliers and lengths nearly so. Several bodies start from the solution for the
+    targets' geometric mean (Newton with exact Jacobians, one body), with the inverse Jacobian
+    there as every body's first Broyden matrix; one body starts from the template.
+    """
+    n, k = target.shape
+    lo, hi = np.log(_BOUNDS)
+    goal = np.log(target)
+    ev64 = _Proxies(model, np.float64)
+    ev = _Proxies(model, np.float32)
+    start = np.zeros((1, k))
+    if n > 1:
+        start = np.clip(_newton(ev64, start, goal.mean(axis=0, keepdims=True), MEAN_NEWTON),
+                        lo, hi)
+    j0 = _jacobian(ev64, start)[0] if n > 1 else template_jacobian(model)
+    x = np.repeat(start, n, axis=0)
+
+    def f(xs: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        return np.log(_measure(ev, xs)) - goal[rows]
+
+    x, r, iterations = _levenberg_broyden(f, x, np.repeat(j0[None], n, axis=0), j0, target,
+                                          tol, max_iter)
+    params = np.ones((n, len(PARAMS)))
+    params[:, _COLUMN] = np.exp(x)
+    return params, np.exp(r + goal), iterations
+
+
+def fit(template_or_model: Template | BodyModel, targets: Mapping[str, object],
+        best_effort: bool = False, tol: float = TOL_MM,
+        max_iterations: int = MAX_ITERATIONS) -> Fit:
+    """Body parameters whose deformed bodies measure `targets`.
+
+    template_or_model : a Template (analysed here with `crowd.body.build_model`) or a
+        BodyModel (reuse it when fitting many times).
+    targets : {key: mm} or {key: (N,) mm}, any subset of `crowd.landmarks.KEYS`; the other
+        keys are held at the template's values.
+    best_effort : return the nearest bodies with their residuals instead of raising FitError
+        for contradictory targets or keys that cannot be reached within ACCURACY_MM.
+    Returns a Fit. Raises FitError for bad or contradictory targets (naming the keys), and
+    without best_effort for unreachable ones (naming the keys, bodies and residuals).
+    """
+    model = _model(template_or_model)
+    target, requested = full_targets(model, targets, contradictions=not best_effort)
+    need, reachable = _linear_reach(model, target)
+    out = (need < _BOUNDS[0] * (1.0 - RANGE_SLACK)) | (need > _BOUNDS[1] * (1.0 + RANGE_SLACK))
+    if out.any() and not best_effort:
+        keys = [KEYS[j] for j in np.nonzero(out.any(axis=0))[0]]
+        parts = []
+        for k in keys:
+            j = KEY_ID[k]
+            worst = int(np.argmax(np.abs(np.log(need[:, j])) * out[:, j]))
+            parts.append(f"{k}: {_bodies(out[:, j])}, target {target[worst, j]:.1f} mm "
+                         f"(template {model.measurer.values[j]:.1f}) needs its multiplier "
+                         f"({KEY_PARAM[k]}) near {need[worst, j]:.3g} (to first order), outside "
+                         f"[{_BOUNDS[0, j]}, {_BOUNDS[1, j]}]")
+        raise FitError(f"{model.name}: targets out of range:\n  " + "\n  ".join(parts), keys)
+    # Best effort aims at what the multipliers can reach, so one impossible key does not drag
+    # the whole body along; the residuals are still against the targets asked for.
+    aim = np.where(out.any(axis=1, keepdims=True), reachable, target)
+    params, achieved, it = _solve(model, aim, tol, max_iterations)
+    residual = achieved - target
+    miss = np.abs(residual) > ACCURACY_MM
+    converged = ~miss.any(axis=1)
+    if not best_effort and not converged.all():
+        keys = [KEYS[j] for j in np.nonzero(miss.any(axis=0))[0]]
+        x = params[:, _COLUMN]
+        edge = (x <= _BOUNDS[0] * (1 + 1e-9)) | (x >= _BOUNDS[1] * (1 - 1e-9))
+        parts = []
+        for k in keys:
+            j = KEY_ID[k]
+            rows = miss[:, j]
+            worst = int(np.argmax(np.abs(residual[:, j]) * rows))
+            why = (f"its multiplier ({KEY_PARAM[k]}) would leave [{_BOUNDS[0, j]}, "
+                   f"{_BOUNDS[1, j]}]" if (edge[:, j] & rows).any() else
+                   "not reachable together with the other targets on this template")
+            parts.append(f"{k}: {_bodies(rows)}, worst residual {residual[worst, j]:+.1f} mm "
+                         f"(target {target[worst, j]:.1f}); {why}")
+        notes = "".join(f"\n  note: {s}" for s in model.notes)
+        raise FitError(f"{model.name}: targets not reached within {ACCURACY_MM} mm (use "
+                       "best_effort / --best-effort for the nearest body):\n  "
+                       + "\n  ".join(parts) + notes, keys)
+    return Fit(params=params, target=target, achieved=achieved, requested=requested,
+               converged=converged, iterations=it)
+
+
+# --- ANSUR II subjects ----------------------------------------------------------------------
+
+def ansur2_rows(sex: str, directory: Path | None = None) -> list[dict[str, str]]:
+    """The ANSUR II public CSV rows of `sex` ('female' | 'male') as dicts (column -> text).
+
+    CrowdError naming the path when the data are not there (they live in ../shared beside
+    the repository, see SOURCE.txt there).
+    """
+    if sex not in ANSUR2_FILES:
+        raise CrowdError(f"ANSUR II sex must be one of {', '.join(ANSUR2_FILES)}, got {sex!r}")
+    path = (directory or ANSUR2_DIR) / ANSUR2_FILES[sex]
+    if not path.is_file():
+        raise CrowdError(f"ANSUR II data not found: {path} (expected the public CSVs in "
+                         "../shared/data/ansur2 beside the repository)")
+    with open(path, encoding="utf-8", errors="replace", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def ansur2_targets(rows: list[dict[str, str]]) -> dict[str, np.ndarray]:
+    """{key: (N,) mm} for the keys with an ANSUR II variable (`Landmark.ansur2`; a difference
+    of two columns where it says so), from `ansur2_rows` rows."""
+    out = {}
+    for lm in LANDMARKS:
+        cols = lm.ansur2_variables()
+        if not cols:
+            continue
+        try:
+            vals = [np.array([float(r[c]) for r in rows]) for c in cols]
+        except KeyError as exc:
+            raise CrowdError(f"ANSUR II rows lack column {exc.args[0]!r} ({lm.key})") from None
+        out[lm.key] = vals[0] - vals[1] if len(vals) == 2 else vals[0]
+    return out
+
+
+def ansur2_subject(sex: str, subject_id: str, directory: Path | None = None
+                   ) -> dict[str, float]:
+    """{key: mm} of one ANSUR II subject (by its SubjectId); CrowdError if unknown."""
+    rows = ansur2_rows(sex, directory)
+    pick = [r for r in rows if r.get("SubjectId", r.get("subjectid", "")).strip()
+            == str(subject_id).strip()]
+    if not pick:
+        raise CrowdError(f"ANSUR II {sex}: no subject with SubjectId {subject_id!r} "
+                         f"({len(rows)} subjects, ids like {rows[0].get('SubjectId')!r})")
+    return {k: float(v[0]) for k, v in ansur2_targets(pick[:1]).items()}

@@ -1,0 +1,150 @@
+"""Fitting bodies to measurements (crowd.fit): real ANSUR II subjects to within 1 mm on the
+mesh measured afresh, subsets of keys holding the others, every key movable, the solver
+vectorised, bad and contradictory targets named, best effort."""
+
+import numpy as np
+import pytest
+
+from conftest import SHARED
+from crowd import gltf_io
+from crowd.body import KEY_PARAM, PARAM_ID, build_model, deform
+from crowd.fit import (
+    ACCURACY_MM,
+    FitError,
+    ansur2_rows,
+    ansur2_subject,
+    ansur2_targets,
+    fit,
+    template_jacobian,
+)
+from crowd.landmarks import KEYS
+from crowd.resources import default_template_path
+
+ANSUR = SHARED / "data" / "ansur2"
+needs_ansur = pytest.mark.skipif(not ANSUR.is_dir(),
+                                 reason="../shared/data/ansur2 not present (ANSUR II CSVs)")
+# Share of ANSUR II subjects whose 19 measurements the mannequins reach within 1 mm, as
+# measured over 1,000 subjects (benchmarks/bench_fit.py): the rest ask for crotch curves the
+# mannequins' lower torsos cannot make (see the report in benchmarks/RESULTS.md).
+REACH = {"female": 0.85, "male": 0.5}
+SUBJECTS = 60
+
+
+@pytest.fixture(scope="module")
+def models():
+    out = {}
+    for sex in ("female", "male"):
+        tpl = gltf_io.load(default_template_path(sex))
+        out[sex] = build_model(tpl)
+    return out
+
+
+@needs_ansur
+@pytest.mark.parametrize("sex", ["female", "male"])
+def test_ansur_subjects_measure_their_targets_on_the_deformed_mesh(models, sex):
+    """Random ANSUR II subjects (women on the female mannequin, men on the male): the bodies
+    fit() reports reached have every measurement within 1 mm when the whole deformed mesh is
+    measured afresh; the share reached is the documented one."""
+    model = models[sex]
+    rows = ansur2_rows(sex)
+    pick = np.random.default_rng(5).choice(len(rows), SUBJECTS, replace=False)
+    targets = ansur2_targets([rows[i] for i in pick])
+    f = fit(model, targets, best_effort=True)
+    assert f.converged.mean() >= REACH[sex]
+    ok = np.nonzero(f.converged)[0]
+    measured = model.measurer.measure(deform(model, f.params[ok], normals=False).positions)
+    requested = [KEYS.index(k) for k in targets]
+    err = np.abs(measured[:, requested] - f.target[ok][:, requested])
+    assert err.max() <= ACCURACY_MM
+    held = [j for j in range(len(KEYS)) if j not in requested]        # knee girth, scye
+    assert np.abs(measured[:, held] - model.measurer.values[held]).max() <= ACCURACY_MM
+
+
+@needs_ansur
+def test_an_ansur_subject_by_id():
+    rows = ansur2_rows("female")
+    sid = rows[3]["SubjectId"]
+    t = ansur2_subject("female", sid)
+    assert t["body_height"] == float(rows[3]["stature"])
+    assert t["front_lower_torso"] == (float(rows[3]["crotchlengthomphalion"])
+                                      - float(rows[3]["crotchlengthposterioromphalion"]))
+    assert "knee_girth" not in t and "scye_length" not in t      # no ANSUR II variable
+    with pytest.raises(Exception, match="no subject with SubjectId"):
+        ansur2_subject("female", "no-such-id")
+
+
+def test_a_subset_changes_only_what_it_asks_for(models):
+    model = models["female"]
+    f = fit(model, {"waist_girth": 780.0, "hip_girth": 990.0, "inside_leg": 790.0})
+    got = model.measurer.measure(deform(model, f.params, normals=False).positions)[0]
+    want = model.measurer.values.copy()
+    want[[KEYS.index("waist_girth"), KEYS.index("hip_girth"), KEYS.index("inside_leg")]] = (
+        780.0, 990.0, 790.0)
+    assert np.abs(got - want).max() <= ACCURACY_MM
+    assert f.requested.sum() == 3
+
+
+def test_every_key_has_a_multiplier_that_moves_it(models):
+    """The template Jacobian (log measurement over log multiplier) has a clear diagonal and full
+    rank: no key is left without a parameter, none is a copy of another."""
+    for model in models.values():
+        j = template_jacobian(model)
+        assert np.abs(np.diag(j)).min() > 0.05
+        assert np.linalg.matrix_rank(j) == len(KEYS)
+        assert np.linalg.cond(j) < 1e3
+
+
+def test_many_bodies_fit_as_each_would_alone(models):
+    model = models["female"]
+    waist = np.array([720.0, 860.0, 1000.0])
+    height = np.array([1550.0, 1650.0, 1720.0])
+    together = fit(model, {"waist_girth": waist, "body_height": height})
+    for i in range(3):
+        alone = fit(model, {"waist_girth": waist[i], "body_height": height[i]})
+        assert np.abs(alone.achieved[0] - together.achieved[i]).max() <= ACCURACY_MM
+        assert np.abs(alone.params[0] - together.params[i]).max() < 1e-2
+
+
+def test_bad_targets_are_named(models):
+    model = models["female"]
+    with pytest.raises(FitError, match="'waist'.*keys: ankle_girth") as e:
+        fit(model, {"waist": 800.0})
+    assert e.value.keys == ("waist",)
+    with pytest.raises(FitError, match="hip_girth: body 1") as e:
+        fit(model, {"hip_girth": [1000.0, np.nan], "waist_girth": [800.0, 810.0]})
+    assert e.value.keys == ("hip_girth",)
+    with pytest.raises(FitError, match="waist_girth: body 0"):
+        fit(model, {"waist_girth": -5.0})
+    with pytest.raises(FitError, match="disagree in length"):
+        fit(model, {"waist_girth": [800.0, 810.0], "hip_girth": [1000.0, 1010.0, 990.0]})
+
+
+def test_contradictions_are_named_and_best_effort_answers_them(models):
+    model = models["female"]
+    with pytest.raises(FitError, match=r"inside_leg, waist_height \(the template's, not "
+                                       r"requested\).*crotch must lie below the waist") as e:
+        fit(model, {"inside_leg": 1000.0})
+    assert e.value.keys == ("inside_leg", "waist_height")
+    with pytest.raises(FitError, match="inside_leg, waist_height"):
+        fit(model, {"inside_leg": 900.0, "waist_height": 880.0})
+    f = fit(model, {"inside_leg": 900.0, "waist_height": 880.0}, best_effort=True)
+    assert not f.converged[0]
+    assert f.residual[0, KEYS.index("inside_leg")] != pytest.approx(0.0, abs=ACCURACY_MM)
+
+
+def test_a_multiplier_outside_its_range_is_named(models):
+    """A waist of 50 m needs a waist multiplier far beyond 10 (the paper's range): an error
+    naming the key and the range, and with best effort the nearest body and its residual."""
+    model = models["female"]
+    with pytest.raises(FitError, match=r"waist_girth: body 0, target 50000.0 mm .* needs its "
+                                       r"multiplier \(waist_girth\) near .*outside "
+                                       r"\[0\.1, 10\.0\]") as e:
+        fit(model, {"waist_girth": 50000.0})
+    assert e.value.keys == ("waist_girth",)
+    f = fit(model, {"waist_girth": 50000.0}, best_effort=True)
+    assert not f.converged[0]
+    assert np.argmax(f.params[0]) == PARAM_ID[KEY_PARAM["waist_girth"]]
+    assert ((f.params >= 0.1) & (f.params <= 10.0)).all()
+    assert f.residual[0, KEYS.index("waist_girth")] < -ACCURACY_MM
+    m = f.measurements(0)["waist_girth"]
+    assert m["error"] == pytest.approx(m["achieved"] - m["target"]) and m["requested"]
