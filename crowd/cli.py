@@ -114,6 +114,25 @@ def cmd_measure(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_fit(args: argparse.Namespace) -> int:
+    from .export import read_targets, write_avatar
+
+    doc = write_avatar(args.template, read_targets(args.targets), args.out,
+                       report_path=args.report, best_effort=args.best_effort)
+    print(f"wrote {doc['out']}" + (f" and {args.report}" if args.report else ""))
+    missed = []
+    for key, m in doc["measurements"].items():
+        if m["requested"]:
+            print(f"{key:<18} target {m['target']:>8.1f}  achieved {m['achieved']:>8.1f}  "
+                  f"error {m['error']:>+7.2f} mm")
+            if abs(m["error"]) > 1.0:
+                missed.append(key)
+    if missed:
+        print(f"crowd fit: best effort: {', '.join(missed)} off by more than 1 mm (see the "
+              "residuals above)", file=sys.stderr)
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
     from .resources import scenes_dir
@@ -215,6 +234,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help='print {"measurements": {key: mm}, "template", "units", "landmarks": '
                         '{key: {paper_id, type, ansur2, ...}}} as JSON')
     p.set_defaults(func=cmd_measure)
+    p = sub.add_parser("fit", help="fit a template to target measurements (mm) and write the "
+                                   "rigged, animated avatar as .glb")
+    p.add_argument("template", help="a skinned humanoid .glb/.gltf")
+    p.add_argument("--targets", required=True,
+                   help="JSON file {key: mm, ...} (keys: crowd measure's), or "
+                        "ansur2:<female|male>:<SubjectId> for an ANSUR II subject")
+    p.add_argument("--out", required=True, help="avatar .glb to write (never the template)")
+    p.add_argument("--report", help='JSON report to write: {"measurements": {key: {"target", '
+                                    '"achieved", "error", "requested"}}, "params", ...}')
+    p.add_argument("--best-effort", action="store_true",
+                   help="write the nearest body with per-key residuals instead of failing on "
+                        "unreachable or contradictory targets")
+    p.set_defaults(func=cmd_fit)
     p = sub.add_parser("sample", help="sample people's target measurements from a survey")
     p.add_argument("--count", type=int, required=True)
     p.add_argument("--sex", choices=["female", "male", "mixed"], default="mixed")

@@ -1,0 +1,85 @@
+"""Fitting 1,000 real bodies to all 21 measurements (crowd.fit), timed, with the accuracy.
+
+For each sex, 1,000 ANSUR II subjects (a fixed random draw) are fitted on that sex's mannequin
+with best_effort, and the error of every key is measured afresh on the deformed meshes. ANSUR
+II has no knee girth or scye depth; so that all 21 keys are targets, each subject's knee girth
+is the template's scaled by the mean of their calf and thigh ratios to the template, and
+their scye length the template's scaled by their back length's ratio.
+
+    .venv/bin/python benchmarks/bench_fit.py [--bodies 1000] [--seed 0] [--sex female male]
+
+Prints the fit time (the template's analysis, done once, is timed apart), how many bodies
+reached every key within 1 mm, and per key the max and 95th-percentile |error| over all
+bodies and over the ones reached.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from crowd import gltf_io
+from crowd.body import build_model, deform
+from crowd.fit import ACCURACY_MM, ansur2_rows, ansur2_targets, fit, template_jacobian
+from crowd.landmarks import KEYS
+from crowd.resources import default_template_path
+
+CHUNK = 100  # bodies deformed at once when measuring afresh
+
+
+def targets_for(model, rows: list[dict[str, str]]) -> dict[str, np.ndarray]:
+    """The 19 ANSUR II keys of `rows`, plus knee girth and scye length derived as the module
+    docstring says."""
+    t = ansur2_targets(rows)
+    base = dict(zip(KEYS, model.measurer.values, strict=True))
+    t["knee_girth"] = base["knee_girth"] * 0.5 * (t["calf_girth"] / base["calf_girth"]
+                                                  + t["thigh_girth"] / base["thigh_girth"])
+    t["scye_length"] = base["scye_length"] * t["back_length"] / base["back_length"]
+    return t
+
+
+def run(sex: str, bodies: int, seed: int) -> None:
+    tpl = gltf_io.load(default_template_path(sex))
+    t0 = time.perf_counter()
+    model = build_model(tpl)
+    template_jacobian(model)
+    model.basis(model.measurer.vertices)
+    analysis = time.perf_counter() - t0
+    rows = ansur2_rows(sex)
+    pick = np.random.default_rng(seed).choice(len(rows), size=bodies, replace=False)
+    targets = targets_for(model, [rows[i] for i in pick])
+    t0 = time.perf_counter()
+    f = fit(model, targets, best_effort=True)
+    elapsed = time.perf_counter() - t0
+    measured = np.concatenate([
+        model.measurer.measure(deform(model, f.params[lo:lo + CHUNK], normals=False).positions)
+        for lo in range(0, bodies, CHUNK)])
+    err = np.abs(measured - f.target)
+    ok = (err <= ACCURACY_MM).all(axis=1)
+    print(f"\n{sex} mannequin, {bodies} ANSUR II {sex} subjects (seed {seed}), all 21 keys: "
+          f"fit {elapsed:.2f} s ({1000 * elapsed / bodies:.2f} ms a body; analysis once "
+          f"{analysis:.2f} s), {f.iterations} iterations; {ok.sum()} bodies "
+          f"({100 * ok.mean():.1f} %) within {ACCURACY_MM} mm on every key")
+    print(f"{'key':<18} {'max':>9} {'p95':>9}   {'max (reached)':>13} {'p95 (reached)':>13}")
+    for j, k in enumerate(KEYS):
+        e, r = err[:, j], err[ok, j]
+        print(f"{k:<18} {e.max():>9.3f} {np.percentile(e, 95):>9.3f}   "
+              f"{r.max() if r.size else np.nan:>13.4f} "
+              f"{np.percentile(r, 95) if r.size else np.nan:>13.4f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--bodies", type=int, default=1000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--sex", nargs="+", default=["female", "male"],
+                    choices=["female", "male"])
+    args = ap.parse_args()
+    for sex in args.sex:
+        run(sex, args.bodies, args.seed)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,188 @@
+"""Avatar export (crowd.export, `crowd fit`): the rigged .glb and its report, the ANSUR II
+shortcut, never overwriting the template, nothing written on failure, the Khronos validator,
+and root motion that keeps the stance foot planted on longer legs."""
+
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import SHARED
+from crowd import fit as fit_module
+from crowd import gltf_io
+from crowd.body import PARAM_ID, PARAMS, build_model
+from crowd.cli import main
+from crowd.export import avatar, stance_slide
+from crowd.landmarks import KEYS
+from crowd.resources import default_template_path
+from crowd.skinning import pose_template
+
+ROOT = Path(__file__).resolve().parents[1]
+NODE_MODULES = ROOT / ".venv" / "node" / "node_modules"
+TARGETS = {"waist_girth": 780.0, "hip_girth": 990.0, "inside_leg": 790.0}
+
+
+@pytest.fixture(scope="module")
+def female():
+    tpl = gltf_io.load(default_template_path("female"))
+    return tpl, build_model(tpl)
+
+
+@pytest.fixture
+def template(tmp_path) -> Path:
+    path = tmp_path / "template.glb"
+    shutil.copyfile(default_template_path("female"), path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    """`crowd fit` run once: the template, targets, avatar and report paths, exit code."""
+    d = tmp_path_factory.mktemp("fit")
+    tpl = d / "template.glb"
+    shutil.copyfile(default_template_path("female"), tpl)
+    targets = d / "targets.json"
+    targets.write_text(json.dumps(TARGETS))
+    out, report = d / "avatar.glb", d / "report.json"
+    rc = main(["fit", str(tpl), "--targets", str(targets), "--out", str(out),
+               "--report", str(report)])
+    return tpl, out, report, rc
+
+
+def test_crowd_fit_writes_the_avatar_and_its_report(written, female):
+    tpl_path, out, report, rc = written
+    assert rc == 0
+    doc = json.loads(report.read_text())
+    meas = doc["measurements"]
+    assert list(meas) == list(KEYS)
+    for k, want in TARGETS.items():
+        m = meas[k]
+        assert m["target"] == want and m["requested"]
+        assert abs(m["error"]) <= 1.0 and m["error"] == pytest.approx(m["achieved"] - want,
+                                                                      abs=2e-3)
+    assert doc["converged"] and doc["max_error_mm"] <= 1.0
+    assert set(doc["params"]) == set(PARAMS)
+    # achieved is what the written file measures
+    tpl, model = female
+    body = gltf_io.load(out)
+    got = model.measurer.measure(body.positions.astype(np.float64))
+    for k in KEYS:
+        assert meas[k]["achieved"] == pytest.approx(got[KEYS.index(k)], abs=2e-3)
+    held = [k for k in KEYS if k not in TARGETS]
+    assert max(abs(meas[k]["error"]) for k in held) <= 1.0
+    # a rigged, animated copy of the template: same skin, new skeleton
+    assert body.num_vertices == tpl.num_vertices and body.num_joints == tpl.num_joints
+    assert np.array_equal(body.triangles, tpl.triangles)
+    assert np.array_equal(body.joints, tpl.joints)
+    assert np.allclose(body.weights, tpl.weights)
+    assert [c.name for c in body.clips] == [c.name for c in tpl.clips]
+    assert not np.allclose(body.node_translations, tpl.node_translations)
+    assert not np.allclose(body.inverse_bind, tpl.inverse_bind)
+    rho = body.extras["leg_ratio"]
+    stride = tpl.extras["clips"]["walk"]["stride_m"]
+    assert body.extras["clips"]["walk"]["stride_m"] == pytest.approx(rho * stride, abs=1e-5)
+    # its bind pose skins to itself, and the walk keeps its feet on the floor
+    rest = pose_template(body, None, np.zeros(1))
+    assert np.abs(rest.positions[0] - body.positions).max() < 1e-5
+    walk = pose_template(body, "walk", np.linspace(0.0, 1.1, 23, endpoint=False))
+    lowest = walk.positions[..., 1].min(axis=1)
+    assert -0.01 < lowest.min() < 0.01
+    assert Path(tpl_path).read_bytes() == default_template_path("female").read_bytes()
+
+
+@pytest.mark.skipif(shutil.which("node") is None
+                    or not (NODE_MODULES / "gltf-validator").is_dir(),
+                    reason="needs node and gltf-validator in .venv/node (make setup installs them)")
+def test_the_avatar_passes_the_khronos_validator(written):
+    out = written[1]
+    res = subprocess.run(["node", str(ROOT / "tools" / "validate_gltf.cjs"), str(out)],
+                         env=dict(os.environ, NODE_PATH=str(NODE_MODULES)),
+                         capture_output=True, text=True, check=True, timeout=120)
+    report = json.loads(res.stdout)
+    errors = [f"{m['code']} at {m.get('pointer')}: {m['message']}"
+              for m in report["issues"]["messages"] if m["severity"] == 0]
+    assert report["issues"]["numErrors"] == 0, errors
+
+
+def test_the_template_is_never_overwritten(template, tmp_path, capsys):
+    before = template.read_bytes()
+    targets = tmp_path / "t.json"
+    targets.write_text(json.dumps(TARGETS))
+    alias = tmp_path / "sub" / ".." / "template.glb"
+    (tmp_path / "sub").mkdir()
+    rc = main(["fit", str(template), "--targets", str(targets), "--out", str(alias)])
+    assert rc == 2
+    assert "is the template itself; refusing to overwrite it" in capsys.readouterr().err
+    rc = main(["fit", str(template), "--targets", str(targets), "--out",
+               str(tmp_path / "a.glb"), "--report", str(template)])
+    assert rc == 2 and template.read_bytes() == before
+    assert not (tmp_path / "a.glb").exists()
+
+
+def test_bad_targets_fail_clearly_and_write_nothing(template, tmp_path, capsys):
+    out = tmp_path / "avatar.glb"
+    bad = tmp_path / "bad.json"
+    for doc, says in (({"inside_leg": 1000.0}, "contradictory targets inside_leg"),
+                      ({"waist": 800}, "unknown measurement key(s) 'waist'"),
+                      ({"waist_girth": "wide"}, "waist_girth: expected a number of mm"),
+                      ([1, 2], "expected a JSON object")):
+        bad.write_text(json.dumps(doc))
+        assert main(["fit", str(template), "--targets", str(bad), "--out", str(out)]) == 2
+        assert says in capsys.readouterr().err
+        assert not out.exists()
+    assert main(["fit", str(template), "--targets", str(tmp_path / "none.json"), "--out",
+                 str(out)]) == 2
+    assert "targets file not found" in capsys.readouterr().err
+    # --best-effort writes the nearest body and says what it missed
+    bad.write_text(json.dumps({"inside_leg": 900.0, "waist_height": 880.0}))
+    report = tmp_path / "r.json"
+    assert main(["fit", str(template), "--targets", str(bad), "--out", str(out), "--report",
+                 str(report), "--best-effort"]) == 0
+    assert "best effort" in capsys.readouterr().err
+    doc = json.loads(report.read_text())
+    assert not doc["converged"] and doc["max_error_mm"] > 1.0
+    assert out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+@pytest.mark.skipif(not (SHARED / "data" / "ansur2").is_dir(),
+                    reason="../shared/data/ansur2 not present (ANSUR II CSVs)")
+def test_an_ansur_subject_as_targets(template, tmp_path, capsys, monkeypatch):
+    rows = fit_module.ansur2_rows("female")
+    sid = rows[0]["SubjectId"]
+    out, report = tmp_path / "a.glb", tmp_path / "r.json"
+    rc = main(["fit", str(template), "--targets", f"ansur2:female:{sid}", "--out", str(out),
+               "--report", str(report), "--best-effort"])
+    assert rc == 0
+    doc = json.loads(report.read_text())
+    assert doc["measurements"]["body_height"]["target"] == float(rows[0]["stature"])
+    assert main(["fit", str(template), "--targets", "ansur2:female:nobody", "--out",
+                 str(out)]) == 2
+    assert "no subject with SubjectId 'nobody'" in capsys.readouterr().err
+    monkeypatch.setattr(fit_module, "ANSUR2_DIR", tmp_path / "missing")
+    assert main(["fit", str(template), "--targets", f"ansur2:female:{sid}", "--out",
+                 str(out)]) == 2
+    assert "ANSUR II data not found" in capsys.readouterr().err
+
+
+def test_root_motion_scaling_keeps_the_stance_foot_planted(female):
+    """Legs 10 % longer, same joint rotations: scaling the root's travel by the leg ratio keeps
+    the stance foot on a path similar to the template's; without it the foot skates."""
+    _, model = female
+    p = np.ones(len(PARAMS))
+    p[PARAM_ID["calf_length"]] = p[PARAM_ID["thigh_length"]] = 1.1
+    scaled = avatar(model, p)
+    rho = scaled.extras["leg_ratio"]
+    with_it = stance_slide(model, scaled, leg_ratio=rho)
+    without = stance_slide(model, avatar(model, p, root_motion=False), leg_ratio=rho)
+    print(f"\nlegs +10 % (leg ratio {rho:.4f}): stance-foot slide {with_it.slide_mm.max():.1f} mm "
+          f"with root motion scaled, {without.slide_mm.max():.1f} mm without; the template's "
+          f"own sole moves {with_it.clip_mm.max():.1f} mm over its {with_it.stance_s[0]:.2f} s "
+          "stance")
+    assert with_it.slide_mm.max() < 0.2 * without.slide_mm.max()
+    assert without.slide_mm.max() > 20.0
+    assert stance_slide(model, model.template).slide_mm.max() == 0.0
