@@ -15,8 +15,9 @@ compute shader can replicate it line by line; `displacement` is the reference it
 against.
 
 The math, for vertex v at bind position p with deformation bones b_i, weights w_i and weight
-gradients g_i (i < 4, from the skin weights, `BodyModel`), for one body (vectors in the skin's
-bind space, metres):
+gradients g_i (i < 4: the skin weights gathered on the deformation bones, skinning defects
+dropped, smoothed over the mesh over SMOOTH_WIDTH; `BodyModel`), for one body (vectors in the
+skin's bind space, metres):
 
 Length (§3.4: scale along the bone in its LCS, shift the children by the same amount). Bone j
 has joint q_j, unit axis e_j (its LCS +X, `crowd.rig`), length l_j to its chain child (0 for

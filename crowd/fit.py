@@ -13,7 +13,8 @@ belly lengthens the crotch curve) by a joint, equally robust and much faster one
 multipliers against log measurements (girths are exactly linear there, lengths nearly):
 
 1. Several bodies start from the solution for the targets' geometric mean (Newton with
-   exact Jacobians by central differences, one body); one body starts from the template.
+   exact Jacobians by central differences, one body), each moved by the linear model there
+   towards its own targets; one body starts from the template.
 2. Per body, Levenberg-Marquardt steps on a Jacobian started at the exact one there and
    improved by Broyden's rank-one update after every step (`_levenberg_broyden`); each
    multiplier stays within its bounds (the paper's [0.1, 10]; bones within [0.5, 2]).
@@ -22,10 +23,19 @@ multipliers against log measurements (girths are exactly linear there, lengths n
    the proxies' basis) and one measurement.
 
 Targets are validated first: unknown keys, NaN and values <= 0 raise FitError naming the keys
-and bodies, and so do contradictions (an inside leg at or above the waist height, ...) and
-bodies the solver cannot reach within ACCURACY_MM (a multiplier would leave [0.1, 10], or two
-keys that one template cannot set independently), unless best_effort, which returns the
-nearest bodies found with their per-key residuals instead.
+and bodies, and so do contradictions (an inside leg at or above the waist height, ...),
+targets whose multipliers a linear model puts far outside their bounds, and bodies the solver
+cannot reach within ACCURACY_MM (a multiplier at its bound, or keys that one template cannot
+set together), unless best_effort, which returns the nearest bodies found with their per-key
+residuals instead (aiming at what the bounds allow, so one impossible key does not drag the
+rest of the body along).
+
+What the mannequins cannot reach: the two crotch curves (front and back lower torso). Their
+split is the curve's lowest point, which on the mannequins lies at the back of a flat seat, so
+the templates' back curve is 100 mm shorter than ANSUR II's mean and the belly, buttock and
+crotch-shift fields have to make up the difference; subjects whose front curve is nearly
+straight (front minus crotch-to-waist rise under ~30 mm) or whose back is very long are out of
+reach, and the solver's compromise leaves its residual on the trunk's keys.
 """
 
 from __future__ import annotations
@@ -343,10 +353,8 @@ def _solve(model: BodyModel, target: np.ndarray, tol: float, max_iter: int
     """Multipliers (N, P) for targets (N, 21) mm, their measurements (N, 21) mm (float32
     proxies: about 0.1 um from float64) and the iterations run.
 
-    Works on log multipliers against log measurements, where girths are exactly linear in
-    their multipliers and lengths nearly so. Several bodies start from the solution for the
-    targets' geometric mean (Newton with exact Jacobians, one body), with the inverse Jacobian
-    there as every body's first Broyden matrix; one body starts from the template.
+    Steps 1-3 of the module docstring: the mean body by Newton, every body's first guess
+    from the linear model there, then `_levenberg_broyden` on float32 proxies.
     """
     n, k = target.shape
     lo, hi = np.log(_BOUNDS)
@@ -358,7 +366,10 @@ def _solve(model: BodyModel, target: np.ndarray, tol: float, max_iter: int
         start = np.clip(_newton(ev64, start, goal.mean(axis=0, keepdims=True), MEAN_NEWTON),
                         lo, hi)
     j0 = _jacobian(ev64, start)[0] if n > 1 else template_jacobian(model)
-    x = np.repeat(start, n, axis=0)
+    # Each body's first guess: the mean body moved by the linear model there (start solves
+    # the mean target, so r(start) for body i is the mean's log target minus its own).
+    mean = goal.mean(axis=0, keepdims=True)
+    x = np.clip(start + (goal - mean) @ np.linalg.pinv(j0).T, lo, hi)
 
     def f(xs: np.ndarray, rows: np.ndarray) -> np.ndarray:
         return np.log(_measure(ev, xs)) - goal[rows]

@@ -193,3 +193,30 @@ def test_seams_stay_welded():
     b = deform(model, p)
     twin = np.nonzero(rep != np.arange(rep.size))[0]
     assert np.abs(b.positions[:, twin] - b.positions[:, rep[twin]]).max() == 0.0
+
+
+@pytest.mark.parametrize("rel", ["makehuman/makehuman_female.glb", "khronos/CesiumMan.glb"])
+def test_other_rigs_deform_without_folding(models_dir, rel):
+    """A MakeHuman body (53 joints, fingers) and CesiumMan (no clavicles, which the model
+    notes): random bodies keep every triangle the right way out and the soles down."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tpl = gltf_io.load(models_dir / rel)
+    model = build_model(tpl)
+    if "CesiumMan" in rel:
+        assert any("clavicle_length" in n for n in model.notes)
+    p = np.random.default_rng(6).uniform(0.85, 1.2, (6, len(PARAMS)))
+    b = deform(model, p)
+    tri = tpl.triangles.astype(np.int64)
+    p0 = tpl.positions.astype(np.float64)
+
+    def faces(q):
+        return np.cross(q[..., tri[:, 1], :] - q[..., tri[:, 0], :],
+                        q[..., tri[:, 2], :] - q[..., tri[:, 0], :])
+
+    assert (np.einsum("ntd,td->nt", faces(b.positions), faces(p0)) > 0).all()
+    feet = model.segmentation.mask("foot_l") | model.segmentation.mask("foot_r")
+    up = model.trunk.up
+    assert np.abs((b.positions[:, feet] @ up).min(axis=1) - model.floor).max() < 1e-3
