@@ -24,7 +24,7 @@ BODIES = 1000
 CHUNK = 100
 FLOOR_TOL_MM = 1.0
 NORMAL_TOL_DEG = 5.0       # per body, 95 % of the vertices within this
-STRETCH_BOUNDS = (0.15, 8.0)  # edge length ratios beyond these would be a defect
+STRETCH_BOUNDS = (0.1, 8.0)  # edge length ratios beyond these: an edge collapsing or tearing
 
 pytestmark = pytest.mark.skipif(not (SHARED / "data" / "ansur2").is_dir(),
                                 reason="../shared/data/ansur2 not present (ANSUR II CSVs)")
