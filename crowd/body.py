@@ -173,13 +173,13 @@ RAMP_FRACTION = 0.05   # of a bone's length: each end ramp of the length clamp s
 # positive for every F > 2 RAMP_FRACTION = 0.1, the lower end of MULTIPLIER_RANGE
 RAMP_MAX = 0.02        # metres; ... at most 4 cm on long bones
 HEAD_SHARE = 0.5       # the head scales by this share of the neck's multiplier - 1
+ROOT_BLEND = 0.5       # of a limb's root bone: where its skin stops following the torso's field
 SIGMA_FRACTION = 0.25  # half-width W of the front/back blend, of the shorter crotch extent
 # Crotch shift c = e m SHIFT_MAX tanh(SHIFT_GAIN (Bk - Fb) e_f / (SHIFT_MAX e m)), e = e_f
 # forward, e_b backward (the crotch point's distance to the front / back end of the crotch
 # curve), m = min(1, Fb, Bk). |c| < e m / 1.5 keeps z' monotone: psi_z's slope is at most
 # 1.5 / e and the depth map's at least m.
 SHIFT_GAIN = 0.25
-ROOT_BLEND = 0.5       # of a limb's root bone: where its skin stops following the torso's field
 SHIFT_MAX = 0.6
 CROTCH_CORE = 0.3      # psi_u is 1 within this fraction of the hip joints' half-spacing
 MIN_KNOT_GAP = 0.05    # knots closer than this (t units, or this fraction of h-range) move apart
