@@ -82,11 +82,28 @@ def torch_throughput(template: Template, palette: np.ndarray) -> float | None:
         return palette.shape[0] * v / (time.perf_counter() - t0)
 
 
+def random_bodies(model, crowd: Crowd, rng: np.random.Generator
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Give the crowd bodies of random sizes (multipliers ~ lognormal, 5% SD); returns their
+    parameters (N, P) and deformation coefficient rows (N, C)."""
+    from .body import PARAMS, adapt_skeleton, coefficients
+
+    params = np.exp(rng.normal(0.0, 0.05, (len(crowd), len(PARAMS))))
+    trans, ibm, _, _, ratio = adapt_skeleton(model, params)
+    crowd.node_delta = trans - model.template.node_translations[None]
+    crowd.root_scale = ratio
+    crowd.inverse_bind = ibm
+    return params, coefficients(model, params)
+
+
 def run_bench(template: Template, sizes: list[int], size: tuple[int, int] = (640, 360),
-              frames: int = 3, seed: int = 0, log=print) -> dict:
-    """Benchmark every crowd size; returns the JSON-able report."""
+              frames: int = 3, seed: int = 0, bodies: bool = True, log=print) -> dict:
+    """Benchmark every crowd size; returns the JSON-able report. With `bodies`, every person
+    has a body of its own and the skin pass deforms it (the product's path); without, the
+    skin pass only skins the template."""
     import moderngl
 
+    from .body import build_model, deform
     from .camera import Camera, look_at, perspective
     from .gpu import context
     from .gpu.crowd_gpu import CrowdGPU, _frame_targets, draw_floor
@@ -98,11 +115,13 @@ def run_bench(template: Template, sizes: list[int], size: tuple[int, int] = (640
     baked = bake_clips(template, ["walk"] if "walk" in [c.name for c in template.clips]
                        else None)
     rng = np.random.default_rng(seed)
+    model = build_model(template) if bodies else None
     runs = []
     for n in sizes:
         crowd = bench_crowd(n, rng, spread=1.2)
-        gpu = CrowdGPU(template, baked, ctx=ctx)
-        gpu.set_crowd(crowd)
+        gpu = CrowdGPU(template, baked, ctx=ctx, model=model)
+        params, coef = random_bodies(model, crowd, rng) if bodies else (None, None)
+        gpu.set_crowd(crowd, None, coef)
         half = 1.2 * np.sqrt(n)
         cam = Camera(look_at(np.array([0.0, half, 2.2 * half + 5]), np.zeros(3)),
                      perspective(np.radians(45), size[0] / size[1], 0.5, 10 * half + 50),
@@ -146,8 +165,12 @@ def run_bench(template: Template, sizes: list[int], size: tuple[int, int] = (640
                     totals[k] += (time.perf_counter() - t1) * 1000
         m = min(n, CHECK_PEOPLE)
         pal = crowd_palette(template, baked, crowd, 0.1 + frames / 30)
-        ref, _ = linear_blend_skin(template.positions, template.normals, template.joints,
-                                   template.weights, pal[:m])
+        if bodies:
+            sized = deform(model, params[:m])
+            rest, rest_n = sized.positions, sized.normals
+        else:
+            rest, rest_n = template.positions, template.normals
+        ref, _ = linear_blend_skin(rest, rest_n, template.joints, template.weights, pal[:m])
         err = float(np.linalg.norm(gpu.positions(0, m) - ref, axis=-1).max())
         cpu_pal = pal[:min(n, CPU_PEOPLE)]
         skin_ms = totals["skin"] / frames
@@ -169,4 +192,5 @@ def run_bench(template: Template, sizes: list[int], size: tuple[int, int] = (640
     return {"renderer": renderer, "template_vertices": template.num_vertices,
             "template": template.name, "size": list(size), "frames": frames,
             "timing": "glFinish-bracketed wall clock per pass" if lazy else "GL timer queries",
+            "skin_pass": "deform and skin" if bodies else "skin only",
             "runs": [asdict(r) for r in runs]}

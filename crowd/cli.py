@@ -178,7 +178,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     tpl = gltf_io.load(args.template or default_template_path("female"))
     log = (lambda *a, **k: print(*a, file=sys.stderr, **k)) if args.json else print
     report = run_bench(tpl, args.instances, size=args.size or (640, 360), frames=args.frames,
-                       log=log)
+                       bodies=not args.skin_only, log=log)
     if args.json:
         print(json.dumps(report, indent=1))
     return 0
@@ -263,6 +263,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=_size, help="framebuffer WIDTHxHEIGHT (default 640x360)")
     p.add_argument("--frames", type=int, default=3, help="timed frames per size")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--skin-only", action="store_true",
+                   help="everyone the template's size: the skin pass only skins")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("demo", help="the crowd in a window (offscreen frames without a "

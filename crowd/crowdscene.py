@@ -33,6 +33,8 @@ class Group:
     index: np.ndarray
     measurements: dict[str, np.ndarray] | None = None
     percentiles: dict[str, np.ndarray] | None = None
+    model: object = None          # crowd.body.BodyModel when people have their own bodies
+    coefficients: np.ndarray | None = None  # (n, C) their deformation rows
 
 
 def clothing_colors(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -45,9 +47,10 @@ def clothing_colors(n: int, rng: np.random.Generator) -> np.ndarray:
     return rgb ** 2.2  # sRGB-ish picks, stored linear as the shader expects
 
 
-def build_groups(scene: Scene, templates: dict[str, Template], count: int | None = None
-                 ) -> list[Group]:
-    """Split the scene's people by sex and give each a place, a clip, a phase and a speed.
+def build_groups(scene: Scene, templates: dict[str, Template], count: int | None = None,
+                 log=print) -> list[Group]:
+    """Split the scene's people by sex and give each a place, a clip, a phase, a speed and
+    (unless the population source is 'template') a body of its own (`give_bodies`).
 
     templates : loaded templates by sex (those the scene needs).
     count : overrides the scene's head count (e.g. `--instances`).
@@ -94,7 +97,43 @@ def build_groups(scene: Scene, templates: dict[str, Template], count: int | None
         crowd = Crowd(clip=clip, phase=phase, speed=speed[members], position=position,
                       heading=heading, lane_length=np.where(walk_speed > 0, lane, 0.0))
         groups.append(Group(sex, tpl, baked, crowd, colors[members], members))
+    if scene.source != "template":
+        for k, g in enumerate(groups):
+            give_bodies(g, scene.source, seed=scene.seed * 2 + k, log=log)
     return groups
+
+
+def give_bodies(group: Group, source: str, seed: int, log=print) -> None:
+    """Sample the group's people from `source` (ansur2 | table2), fit the template to each
+    (best effort: the rare body a template cannot reach keeps its nearest fit) and store their
+    bodies: adapted skeletons on the crowd, coefficient rows, measurements and percentiles."""
+    import time
+
+    from .anthropometry import EXTRA_COLUMNS, load_models, percentiles, sample_population
+    from .body import adapt_skeleton, build_model, coefficients
+    from .fit import fit
+    from .landmarks import KEYS
+
+    n = len(group.crowd)
+    t0 = time.perf_counter()
+    model = build_model(group.template)
+    pop = sample_population(n, sex=group.sex, source=source, seed=seed)
+    targets = {k: pop.column(k) for k in pop.keys if k not in EXTRA_COLUMNS}
+    result = fit(model, targets, best_effort=True)
+    trans, ibm, _, _, ratio = adapt_skeleton(model, result.params)
+    group.crowd.node_delta = trans - group.template.node_translations[None]
+    group.crowd.root_scale = ratio
+    group.crowd.inverse_bind = ibm
+    group.model = model
+    group.coefficients = coefficients(model, result.params)
+    group.measurements = {k: result.achieved[:, KEYS.index(k)] for k in targets}
+    survey = load_models()[group.sex]
+    group.percentiles = {k: percentiles(survey, k, v) for k, v in group.measurements.items()
+                         if k in survey.keys}
+    worst = float(np.abs(result.residual[:, result.requested]).max())
+    log(f"{n} {'women' if group.sex == 'female' else 'men'} from {source} fitted to "
+        f"{group.template.name} in {time.perf_counter() - t0:.1f} s "
+        f"(worst key {worst:.2f} mm off; {int((~result.converged).sum())} beyond 1 mm)")
 
 
 def scene_camera(scene: Scene, width: int, height: int) -> Camera:

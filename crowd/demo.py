@@ -141,11 +141,11 @@ class CrowdView:
         for p in self.pipelines:
             p.release()
         self.scene.seed = self.state.seed
-        self.groups = build_groups(self.scene, self.templates, self.count)
+        self.groups = build_groups(self.scene, self.templates, self.count, log=self.log)
         self.pipelines = []
         for g in self.groups:
-            gpu = CrowdGPU(g.template, g.baked, ctx=self.ctx)
-            gpu.set_crowd(g.crowd, g.colors)
+            gpu = CrowdGPU(g.template, g.baked, ctx=self.ctx, model=g.model)
+            gpu.set_crowd(g.crowd, g.colors, g.coefficients)
             self.pipelines.append(gpu)
 
     def camera(self) -> Camera:

@@ -81,8 +81,8 @@ def render_scene(scene: str | Path, instances: int | None = None, time: float = 
     groups = build_groups(sc, templates, instances)
     pipelines = []
     for g in groups:
-        gpu = CrowdGPU(g.template, g.baked)
-        gpu.set_crowd(g.crowd, g.colors)
+        gpu = CrowdGPU(g.template, g.baked, model=g.model)
+        gpu.set_crowd(g.crowd, g.colors, g.coefficients)
         pipelines.append(gpu)
     cam = scene_camera(sc, *size)
     rgb = render_frame(pipelines, time, cam)

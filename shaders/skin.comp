@@ -13,7 +13,9 @@ layout(local_size_x = 128) in;
 layout(std430, binding = BINDING_DEFORM_VERTICES) readonly buffer DeformVertices {
     DeformVertex deform_vertices[];
 };
-layout(std430, binding = BINDING_BONE_AXES) readonly buffer BoneAxes { vec4 bone_axes[]; };
+layout(std430, binding = BINDING_DEFORM_BONES) readonly buffer DeformBones {
+    DeformBone deform_bones[];
+};
 layout(std430, binding = BINDING_COEFFICIENTS) readonly buffer Coefficients { float coef[]; };
 #include "common/deform.glsl"
 #endif
@@ -38,7 +40,7 @@ void main() {
 #ifdef USE_DEFORM
     vec3 disp;
     mat3 jac;
-    deform_vertex(deform_vertices[v], person * COEF_STRIDE, disp, jac);
+    deform_vertex(v, person * COEF_STRIDE, disp, jac);
     rest += disp;
     normal = normalize(cofactor3(mat3(1.0) + jac) * normal);
 #endif

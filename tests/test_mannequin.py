@@ -329,7 +329,7 @@ def arm_clearance(t, clip, samples=45):
     assert len(arm) > 500 and len(body) > 5000
     times = np.linspace(0.0, t.clip(clip).duration, samples)
     posed = pose_template(t, clip, times, loop=False)
-    out = np.empty(samples)
+    out = np.zeros(samples)
     for k in range(samples):
         p, nrm = posed.positions[k].astype(np.float64), posed.normals[k].astype(np.float64)
         dist, i = cKDTree(p[body]).query(p[arm])

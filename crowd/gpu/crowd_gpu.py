@@ -125,8 +125,8 @@ class CrowdGPU:
         static = [("VERTICES", v), ("CLIP_FRAMES", frames), ("CLIPS", clips), ("NODES", nodes),
                   ("INVERSE_BIND", ibm)]
         if self.model is not None:
-            dv, axes = pack_deform_vertices(self.model)
-            static += [("DEFORM_VERTICES", dv), ("BONE_AXES", axes)]
+            dv, bones = pack_deform_vertices(self.model)
+            static += [("DEFORM_VERTICES", dv), ("DEFORM_BONES", bones)]
         for name, data in static:
             if data.nbytes > self.max_block:
                 raise ValueError(f"{t.name}: {name.lower()} need {data.nbytes} bytes, more than "
@@ -246,12 +246,14 @@ class CrowdGPU:
         prog = self.skin_prog
         deform = ()
         if self.model is not None:
-            self._bind_static("DEFORM_VERTICES", "BONE_AXES")
+            self._bind_static("DEFORM_VERTICES", "DEFORM_BONES")
             tr = self.model.trunk
             prog["u_trunk_up"].value = tuple(float(x) for x in tr.up)
             prog["u_trunk_left"].value = tuple(float(x) for x in tr.left)
             prog["u_trunk_front"].value = tuple(float(x) for x in tr.front)
             prog["u_trunk_slope"].value = tuple(float(x) for x in tr.slope)
+            for name, value in chain_ranges(self.model).items():
+                prog[name].value = value
             deform = ("COEFFICIENTS",)
         prog["u_vertices"].value = self.num_vertices
         prog["u_stride"].value = self.stride
@@ -354,37 +356,70 @@ class CrowdGPU:
 def deform_defines(model) -> dict[str, int]:
     """The coefficient layout of a crowd.body model as defines for common/deform.glsl."""
     lay = model.layout
-    return {"COEF_DQ": lay.dq.start, "COEF_K": lay.k.start, "COEF_RADIAL": lay.radial.start,
-            "COEF_HEAD": lay.head, "COEF_ALPHA": lay.alpha.start, "COEF_BETA": lay.beta.start,
+    return {"COEF_ROOT": lay.root.start, "COEF_K": lay.k.start,
+            "COEF_RADIAL": lay.radial.start, "COEF_HEAD": lay.head,
+            "COEF_ALPHA": lay.alpha.start, "COEF_BETA": lay.beta.start,
             "COEF_LOWER": lay.lower.start, "COEF_CROSS": lay.cross.start,
             "COEF_FLOOR": lay.floor, "KNOTS": lay.knots, "TRUNK_KNOTS": lay.trunk,
+            "DEFORM_BONES": lay.bones, "LENGTH_CHAINS": layout.LENGTH_CHAIN_COUNT,
             "COEF_STRIDE": -(-lay.size // 4) * 4}
 
 
 def pack_deform_vertices(model) -> tuple[np.ndarray, np.ndarray]:
     """The body-independent deformation terms of every template vertex (crowd.body's
-    vertex_terms) as DeformVertex records, and the bones' axes (B, 4) float32."""
-    from ..body import vertex_terms
+    vertex_terms) as DeformVertex records, and the DeformBone table."""
+    from ..body import LENGTH_CHAINS, vertex_terms
 
+    b = model.bone_joint.shape[0]
+    if b > layout.MAX_DEFORM_BONES or len(LENGTH_CHAINS) != layout.LENGTH_CHAIN_COUNT:
+        raise ValueError(f"{model.name}: {b} deformation bones and {len(LENGTH_CHAINS)} length "
+                         f"chains; the GPU layout holds {layout.MAX_DEFORM_BONES} and "
+                         f"{layout.LENGTH_CHAIN_COUNT}")
     tm = vertex_terms(model, np.arange(model.template.num_vertices))
-    dv = layout.DEFORM_VERTEX.zeros(model.template.num_vertices)
-    dv["bone"] = tm.bone
-    dv["chain"] = tm.chain + 1
+    v = model.template.num_vertices
+    dv = layout.DEFORM_VERTEX.zeros(v)
+    dv["limb"] = tm.limb + 1
     dv["knot"] = tm.lo
     dv["head"] = tm.head
-    dv["d_s"][..., :3], dv["d_s"][..., 3] = tm.d, tm.s
-    dv["rho_ds"][..., :3], dv["rho_ds"][..., 3] = tm.rho, tm.ds
     dv["grad_w"][..., :3], dv["grad_w"][..., 3] = tm.grad, tm.weight
-    dv["prof"][..., 0], dv["prof"][..., 1] = tm.sb, tm.dsb
+    dv["d_sb"][..., :3], dv["d_sb"][..., 3] = tm.d, tm.sb
+    dv["rho_dsb"][..., :3], dv["rho_dsb"][..., 3] = tm.rho, tm.dsb
+    dv["axis"][..., :3] = tm.axis
+    s = np.zeros((v, layout.MAX_DEFORM_BONES))
+    ds = np.zeros((v, layout.MAX_DEFORM_BONES))
+    s[:, :b], ds[:, :b] = tm.s, tm.ds
+    dv["s"] = s.reshape(v, -1, 4)
+    dv["ds"] = ds.reshape(v, -1, 4)
+    dv["chain_w"][..., :3], dv["chain_w"][..., 3] = tm.gc, tm.wc
+    dv["chain_beta"][..., :3], dv["chain_beta"][..., 3] = tm.dbeta, tm.beta
+    dv["girdle"][:, 0], dv["girdle"][:, 1] = tm.gam, tm.dgam
     dv["trunk_w"][:, :3], dv["trunk_w"][:, 3] = tm.gt, tm.wt
     dv["huzt"] = np.stack([tm.h, tm.u, tm.z, tm.t], axis=1)
     dv["trunk_knot"][:, 0] = tm.tlo
     dv["trunk_prof"] = np.stack([tm.ts, tm.dts, tm.pi, tm.dpi], axis=1)
     dv["blend"] = np.stack([tm.sig, tm.big_sig, tm.psi, tm.psi_h], axis=1)
     dv["blend2"][:, 0], dv["blend2"][:, 1] = tm.psi_u, tm.psi_z
-    axes = np.zeros((model.bone_axis.shape[0], 4), np.float32)
-    axes[:, :3] = model.bone_axis
-    return dv, axes
+    # Sorted by chain so each chain's bones are one range; the girdle bones once more at the
+    # end (they also widen the torso); bones of no chain left out.
+    order = [i for c in range(len(LENGTH_CHAINS)) for i in np.nonzero(model.bone_chain == c)[0]]
+    order += list(np.nonzero(model.bone_girdle)[0])
+    bones = layout.DEFORM_BONE.zeros(len(order))
+    bones["axis"][:, :3] = model.bone_axis[order]
+    bones["info"][:, 0] = model.bone_chain[order] + 1
+    bones["info"][:, 1] = model.bone_girdle[order]
+    bones["info"][:, 2] = order
+    return dv, bones
+
+
+def chain_ranges(model) -> dict[str, object]:
+    """Uniforms of common/deform.glsl: each length chain's range in the sorted bone table,
+    and the girdle copies' range (see pack_deform_vertices)."""
+    from ..body import LENGTH_CHAINS
+
+    count = [int((model.bone_chain == c).sum()) for c in range(len(LENGTH_CHAINS))]
+    first = list(np.concatenate([[0], np.cumsum(count)[:-1]]).astype(int))
+    return {"u_chain_first": tuple(first), "u_chain_count": tuple(count),
+            "u_girdle_first": int(sum(count)), "u_girdle_count": int(model.bone_girdle.sum())}
 
 
 def pixels_per_radian(camera: Camera) -> float:

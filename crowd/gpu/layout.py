@@ -87,16 +87,23 @@ CLIP_INFO = Struct("ClipInfo", [
 ])
 
 # The body-independent terms of the size deformation of one template vertex (crowd.body's
-# vertex_terms), four influences (deformation bones) and the trunk field. Twin: crowd.body.
+# vertex_terms): four influences, the five length chains, every bone's length clamp and the
+# trunk field. Twin: crowd.body._evaluate.
+MAX_DEFORM_BONES = 32
+LENGTH_CHAIN_COUNT = 5
 DEFORM_VERTEX = Struct("DeformVertex", [
-    ("bone", "uvec4", "deformation bone of each influence"),
-    ("chain", "uvec4", "limb chain + 1 of each influence (0: none)"),
+    ("limb", "uvec4", "limb chain + 1 of each influence's girth profile (0: none)"),
     ("knot", "uvec4", "limb profile interval of each influence"),
     ("head", "uvec4", "1 where the influence is the head bone"),
-    ("d_s", "vec4[4]", "xyz: p - bone joint, w: length clamp s(x)"),
-    ("rho_ds", "vec4[4]", "xyz: radial offset from the bone axis, w: s'(x)"),
     ("grad_w", "vec4[4]", "xyz: weight gradient (1/m), w: weight"),
-    ("prof", "vec4[4]", "x: limb profile weight of the upper knot, y: its d/dx, zw: 0"),
+    ("d_sb", "vec4[4]", "xyz: p - influence joint, w: limb profile weight of the upper knot"),
+    ("rho_dsb", "vec4[4]", "xyz: radial offset from the profile axis, w: d(profile)/dx"),
+    ("axis", "vec4[4]", "xyz: the influence's profile axis"),
+    ("s", f"vec4[{MAX_DEFORM_BONES // 4}]", "length clamp s_b(x_b) of every bone"),
+    ("ds", f"vec4[{MAX_DEFORM_BONES // 4}]", "its slope s_b'(x_b)"),
+    ("chain_w", f"vec4[{LENGTH_CHAIN_COUNT}]", "xyz: gradient of the chain weight, w: W_c"),
+    ("chain_beta", f"vec4[{LENGTH_CHAIN_COUNT}]", "xyz: gradient of beta_c, w: beta_c"),
+    ("girdle", "vec4", "x: gamma(h), y: d gamma / dh, zw: 0"),
     ("trunk_w", "vec4", "xyz: trunk weight gradient, w: trunk weight"),
     ("huzt", "vec4", "trunk coordinates h, u, z and t = z - z_crotch"),
     ("trunk_knot", "uvec4", "x: trunk profile interval"),
@@ -105,7 +112,14 @@ DEFORM_VERTEX = Struct("DeformVertex", [
     ("blend2", "vec4", "d psi/du, d psi/dz, 0, 0"),
 ])
 
-STRUCTS = (VERTEX, INSTANCE, NODE_TRS, CLIP_INFO, DEFORM_VERTEX)
+# One deformation bone.
+DEFORM_BONE = Struct("DeformBone", [
+    ("axis", "vec4", "xyz: unit bone axis (LCS +X), w: 0"),
+    ("info", "uvec4", "x: length chain + 1 (0: none), y: 1 for a girdle bone (clavicle), "
+                      "z: the bone's index in the body model, w: 0"),
+])
+
+STRUCTS = (VERTEX, INSTANCE, NODE_TRS, CLIP_INFO, DEFORM_VERTEX, DEFORM_BONE)
 
 BINDINGS = {
     "VERTICES": 0,
@@ -120,7 +134,7 @@ BINDINGS = {
     "COMMANDS": 9,
     "VERTEX_COLORS": 10,
     "DEFORM_VERTICES": 11,
-    "BONE_AXES": 12,
+    "DEFORM_BONES": 12,
     "COEFFICIENTS": 13,
     "BODY_NODES": 14,
     "BODY_INVERSE_BIND": 15,

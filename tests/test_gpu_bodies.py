@@ -1,0 +1,46 @@
+"""Sized bodies on the GPU: the deform-and-skin pass against crowd.body (the numpy reference).
+
+Tolerances are physical: positions within 0.1 mm, normals within 1 degree.
+"""
+
+import numpy as np
+from test_gpu_crowd import NORMAL_TOL_DEG, POS_TOL, random_crowd
+
+from crowd import gltf_io
+from crowd.crowdpose import bake_clips, crowd_palette
+from crowd.gpu.crowd_gpu import CrowdGPU
+from crowd.skinning import linear_blend_skin
+
+
+def test_sized_bodies_on_gpu_match_the_numpy_deformation():
+    """64 people of random sizes at random times: the GPU's deform-and-skin equals
+    crowd.body.deform (the numpy reference) followed by LBS with each body's adapted
+    skeleton, within 0.1 mm and 1 degree; the adapted skeleton's palettes match too."""
+    from crowd.body import PARAMS, build_model, coefficients, deform
+    from crowd.resources import default_template_path
+
+    tpl = gltf_io.load(default_template_path("female"))
+    model = build_model(tpl)
+    baked = bake_clips(tpl, ["walk", "idle"])
+    rng = np.random.default_rng(21)
+    n = 64
+    params = np.exp(rng.normal(0.0, 0.07, (n, len(PARAMS))))
+    bodies = deform(model, params)
+    crowd = random_crowd(n, 2, rng)
+    crowd.node_delta = bodies.node_translations - tpl.node_translations[None]
+    crowd.root_scale = bodies.leg_ratio
+    crowd.inverse_bind = bodies.inverse_bind
+    gpu = CrowdGPU(tpl, baked, model=model)
+    gpu.set_crowd(crowd, None, coefficients(model, params))
+    gpu.pose(3.21)
+    gpu.skin()
+    pal = crowd_palette(tpl, baked, crowd, 3.21)
+    np.testing.assert_allclose(gpu.palettes(), pal, atol=2e-5)
+    ref_p, ref_n = linear_blend_skin(bodies.positions, bodies.normals, tpl.joints,
+                                     tpl.weights, pal)
+    err = np.linalg.norm(gpu.positions() - ref_p, axis=-1).max()
+    assert err < POS_TOL, f"positions off by {err * 1000:.4f} mm"
+    cos = np.clip(np.sum(gpu.normals() * ref_n, axis=-1), -1, 1)
+    assert np.degrees(np.arccos(cos)).max() < NORMAL_TOL_DEG
+    # The bodies really differ: the deformation moved vertices by centimetres.
+    assert np.linalg.norm(bodies.positions - tpl.positions[None], axis=-1).max() > 0.02
