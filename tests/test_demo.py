@@ -115,3 +115,30 @@ def test_keys_through_glfw_callbacks(scene, xvfb, tmp_path):
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
     assert res.stdout.strip().endswith("all keys ok")
+
+
+def test_click_reports_measurements_and_percentiles():
+    """A click on a person (here: the pixel where its root joint projects) names it and lists
+    its fitted measurements with their survey percentiles; a click on the sky names nobody."""
+    from crowd.demo import CrowdView
+    from crowd.gpu import context
+    from crowd.picking import describe_pick
+    from crowd.resources import scenes_dir
+
+    view = CrowdView(context.headless(), scenes_dir() / "small.toml", instances=1, seed=None,
+                     size=(320, 240), log=lambda *a: None)
+    try:
+        view.state.time = 0.4
+        cam = view.camera()
+        for p in view.pipelines:
+            p.pose(view.state.time)
+        g, p = view.groups[0], view.pipelines[0]
+        pal = p.palettes()[0, p.root_joint]
+        root = pal[:3, :3] @ p.root_bind + pal[:3, 3]
+        x, y, _ = cam.project(root)
+        report = describe_pick(view, float(x), float(y))
+        assert report.startswith(f"person {int(g.index[0])} ({g.sex}")
+        assert "waist_girth" in report and "percentile" in report
+        assert "nobody" in describe_pick(view, 160.0, 2.0)
+    finally:
+        view.release()
