@@ -133,22 +133,6 @@ def survey_keys(survey: Survey) -> dict[str, np.ndarray]:
     return out
 
 
-def subject_targets(data_dir: str | Path, sex: str, subject_id: int) -> dict[str, float]:
-    """The measurements (mm) of one ANSUR II subject, keyed like the 21 landmarks."""
-    if sex not in SEXES:
-        raise PopulationError(f"sex must be female or male, got {sex!r}")
-    path = Path(data_dir) / SURVEY_FILES[sex]
-    if not path.is_file():
-        raise PopulationError(f"{path}: the ANSUR II {sex} CSV is not there")
-    survey = read_survey(path)
-    rows = np.nonzero(survey.ids == subject_id)[0]
-    if rows.size == 0:
-        raise PopulationError(f"{path}: no subject {subject_id} "
-                              f"(ids run {survey.ids.min()}..{survey.ids.max()})")
-    keys = survey_keys(survey)
-    return {k: float(v[rows[0]]) for k, v in keys.items() if k not in EXTRA_COLUMNS}
-
-
 # --- the copula model -------------------------------------------------------------------------
 
 _NORMAL = NormalDist()
