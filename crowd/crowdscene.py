@@ -53,9 +53,11 @@ def build_groups(scene: Scene, templates: dict[str, Template], count: int | None
     (unless the population source is 'template') a body of its own (`give_bodies`).
 
     templates : loaded templates by sex (those the scene needs).
-    count : overrides the scene's head count (e.g. `--instances`).
+    count : overrides the scene's head count (e.g. `--instances`). Fewer people than the
+        scene holds are the ones standing nearest the camera's target, so a cut-down crowd
+        (a software renderer's) still fills the view; more are placed by the layout.
     """
-    n = count if count is not None else scene.count
+    n = max(count if count is not None else scene.count, scene.count)
     rng = np.random.default_rng(scene.seed)
     female = rng.random(n) < scene.female_fraction
     place = place_people(scene.layout, n, rng)
@@ -97,10 +99,42 @@ def build_groups(scene: Scene, templates: dict[str, Template], count: int | None
         crowd = Crowd(clip=clip, phase=phase, speed=speed[members], position=position,
                       heading=heading, lane_length=np.where(walk_speed > 0, lane, 0.0))
         groups.append(Group(sex, tpl, baked, crowd, colors[members], members))
+    if count is not None and count < n:
+        groups = _nearest(groups, np.asarray(scene.camera.target), count)
     if scene.source != "template":
         for k, g in enumerate(groups):
             give_bodies(g, scene.source, seed=scene.seed * 2 + k, log=log)
     return groups
+
+
+def ground_positions(group: Group) -> np.ndarray:
+    """(n, 3) where each person stands at time 0: a lane walker is its phase's walk along
+    the lane from the lane's start (approximately: the clip's mean speed)."""
+    c = group.crowd
+    walk = np.linalg.norm(group.baked.stride[c.clip], axis=1) / group.baked.duration[c.clip]
+    lane = c.lanes().astype(np.float64)
+    travel = np.where(lane > 0, np.mod(c.phase * walk, np.maximum(lane, 1e-9)), 0.0)
+    forward = np.stack([np.sin(c.heading), np.zeros_like(c.heading), np.cos(c.heading)], -1)
+    return c.position + forward * travel[:, None]
+
+
+def _nearest(groups: list[Group], target: np.ndarray, count: int) -> list[Group]:
+    """Keep the `count` people standing nearest `target` (on the floor) at time 0."""
+    where = np.concatenate([ground_positions(g) for g in groups])
+    dist = np.linalg.norm(where[:, [0, 2]] - target[[0, 2]], axis=1)
+    keep = np.zeros(dist.shape, bool)
+    keep[np.argsort(dist, kind="stable")[:count]] = True
+    out, start = [], 0
+    for g in groups:
+        k = keep[start:start + len(g.crowd)]
+        start += len(g.crowd)
+        if k.any():
+            c = g.crowd
+            crowd = Crowd(clip=c.clip[k], phase=c.phase[k], speed=c.speed[k],
+                          position=c.position[k], heading=c.heading[k],
+                          lane_length=c.lanes()[k])
+            out.append(Group(g.sex, g.template, g.baked, crowd, g.colors[k], g.index[k]))
+    return out
 
 
 def give_bodies(group: Group, source: str, seed: int, log=print) -> None:

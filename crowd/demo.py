@@ -116,6 +116,14 @@ class CrowdView:
         self.pipelines = []
         self.groups = []
         self.populate()
+        if self.count < self.scene.count:
+            # A cut-down crowd stands round the target: come close enough to see it.
+            from .crowdscene import ground_positions
+
+            spread = max(float(np.linalg.norm(ground_positions(g)[:, [0, 2]]
+                                              - self.orbit.target[[0, 2]], axis=1).max())
+                         for g in self.groups)
+            self.orbit.distance = min(self.orbit.distance, max(6.0, 2.2 * spread + 3.0))
 
     def _crowd_size(self, instances: int | None) -> int:
         from .gpu.context import renderer_name
