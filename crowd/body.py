@@ -112,7 +112,7 @@ from .landmarks import KEYS, analyse
 from .measure import Measurer
 from .mesh import weld_map
 from .rig import SIDES, Rig, find_rig
-from .segmentation import REGION_ID, Segmentation, segment
+from .segmentation import REGION_ID, Segmentation, chain_owners, segment
 from .template import Template
 from .transforms import trs_matrix
 
@@ -467,19 +467,6 @@ class BodyModel:
         return self.cache[key]
 
 
-def _owners(rig: Rig, bones: list[int]) -> np.ndarray:
-    """(J,) int64 position in `bones` of each skin joint's nearest ancestor-or-self among
-    them; joints with none get the pelvis's."""
-    where = {k: i for i, k in enumerate(bones)}
-    out = np.zeros(len(rig.parents), dtype=np.int64)
-    for j in range(len(rig.parents)):
-        k = j
-        while k >= 0 and k not in where:
-            k = int(rig.parents[k])
-        out[j] = where[k] if k >= 0 else where[rig.roles["pelvis"]]
-    return out
-
-
 def _bone_region(role: str) -> str:
     """The segmentation region (REGIONS) a deformation bone's vertices lie in."""
     for limb, roles in _LIMB_ROLES.items():
@@ -512,7 +499,7 @@ def _deformation_weights(template: Template, rig: Rig, seg: Segmentation, bones:
     """
     v = template.num_vertices
     nb = len(bones)
-    owner = _owners(rig, bones)
+    owner = chain_owners(rig, bones)
     idx = owner[template.joints.astype(np.int64)]                                 # (V, 4)
     flat = np.arange(v)[:, None] * nb + idx
     dense = np.bincount(flat.ravel(), weights=template.weights.astype(np.float64).ravel(),

@@ -110,7 +110,7 @@ def _chains(rig: Rig) -> dict[str, list[tuple[str, int]]]:
     return out
 
 
-def _owners(rig: Rig, chain_joints: list[int]) -> np.ndarray:
+def chain_owners(rig: Rig, chain_joints: list[int]) -> np.ndarray:
     """(J,) int64 position in `chain_joints` of each skin joint's nearest ancestor-or-self in
     it (a finger's is its hand, a toe's its foot, a clavicle's the chest); joints with none
     (a root above the pelvis) get the pelvis's."""
@@ -209,7 +209,7 @@ def segment(template: Template, rig: Rig | None = None) -> Segmentation:
     v = pos.shape[0]
     chains = _chains(rig)
     chain_joints = [k for chain in chains.values() for _, k in chain]
-    owner = _owners(rig, chain_joints)
+    owner = chain_owners(rig, chain_joints)
     # cw[v, i]: weight vertex v gives chain joint i and the joints it owns (V, K); a region
     # "follows" the weights of its chain's joints.
     idx = owner[template.joints.astype(np.int64)]                                  # (V, 4)
