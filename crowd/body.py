@@ -608,15 +608,6 @@ def _knots(values: list[tuple[str, float]], gap: float, name: str) -> np.ndarray
     return np.array(out, dtype=np.float64)
 
 
-def _proxy_points(m: Measurer, positions: np.ndarray) -> np.ndarray:
-    """(P, 3) the measurer's proxy points (edge points, then cut points) on positions (V, 3),
-    as `crowd.measure` defines them."""
-    x = positions[m.vertices]
-    e = x[m.edge_ij[:, 0]] + m.edge_r[:, None] * (x[m.edge_ij[:, 1]] - x[m.edge_ij[:, 0]])
-    c = e[m.cut_ab[:, 0]] + m.cut_s[:, None] * (e[m.cut_ab[:, 1]] - e[m.cut_ab[:, 0]])
-    return np.concatenate([e, c])
-
-
 def build_model(template: Template, rig: Rig | None = None,
                 segmentation: Segmentation | None = None,
                 measurer: Measurer | None = None) -> BodyModel:

@@ -28,6 +28,18 @@ def random_crowd(n, clips, rng, spread=5.0):
                  heading=rng.uniform(-np.pi, np.pi, n))
 
 
+def walking_tube(travel: float, over: float):
+    """A one-bone tube whose 2 s bend clip also moves the root `travel` m along +Z in the
+    first `over` s: root motion of one stride per loop."""
+    from crowd.template import Channel
+
+    tpl = cylinder_chain(lengths=(0.5,))
+    times = np.array([0.0, over], np.float32)
+    tpl.clips[0].channels.append(Channel(0, "translation", "LINEAR", times, np.array(
+        [[0, 0, 0], [0, 0, travel]], np.float32)))
+    return tpl
+
+
 def compare(tpl, baked, crowd, time, gpu):
     gpu.set_crowd(crowd)
     gpu.pose(time)
@@ -69,13 +81,7 @@ def test_chunking_through_small_storage_blocks():
 
 def test_root_motion_accumulates_per_loop():
     """A clip whose root translation gains a stride per loop keeps travelling."""
-    tpl = cylinder_chain(lengths=(0.5,))
-    from crowd.template import Channel
-
-    times = np.array([0.0, 1.0], np.float32)
-    tpl.clips[0].channels.append(Channel(0, "translation", "LINEAR", times,
-                                         np.array([[0, 0, 0], [0, 0, 2.0]], np.float32)))
-    baked = bake_clips(tpl)
+    baked = bake_clips(walking_tube(travel=2.0, over=1.0))
     np.testing.assert_allclose(baked.stride[0], [0, 0, 2.0])
     crowd = Crowd(clip=np.zeros(3, int), phase=np.array([0.5, 2.5, 4.5]), speed=np.ones(3),
                   position=np.zeros((3, 3)), heading=np.zeros(3))
@@ -163,12 +169,7 @@ def test_crowd_frame_draws_each_person_where_numpy_puts_it():
 
 
 def test_lane_walkers_wrap_on_gpu_as_in_numpy():
-    tpl = cylinder_chain(lengths=(0.5,))
-    from crowd.template import Channel
-
-    times = np.array([0.0, 2.0], np.float32)
-    tpl.clips[0].channels.append(Channel(0, "translation", "LINEAR", times,
-                                         np.array([[0, 0, 0], [0, 0, 3.0]], np.float32)))
+    tpl = walking_tube(travel=3.0, over=2.0)
     baked = bake_clips(tpl)
     n = 40
     rng = np.random.default_rng(8)
