@@ -249,29 +249,34 @@ class _Proxies:
         self.basis = basis[live].reshape(live.sum(), -1).astype(dtype)
         self.base = model.template.positions[m.vertices].astype(dtype)
 
-    def __call__(self, params: np.ndarray, girth: str = "hull") -> np.ndarray:
+    def __call__(self, params: np.ndarray, girth: str = "hull",
+                 hulls: dict[int, np.ndarray] | None = None) -> np.ndarray:
         coef = coefficients(self.model, params)[:, self.live].astype(self.dtype)
         disp = (coef @ self.basis).reshape(params.shape[0], *self.base.shape)
-        return self.measurer.measure_proxies(disp + self.base, girth=girth)
+        return self.measurer.measure_proxies(disp + self.base, girth=girth, hulls=hulls)
 
 
-def _measure(ev: _Proxies, x: np.ndarray, girth: str = "hull") -> np.ndarray:
-    """Log multipliers x (N, 21) in KEYS order -> measurements (N, 21) mm."""
+def _measure(ev: _Proxies, x: np.ndarray, girth: str = "hull",
+             hulls: dict[int, np.ndarray] | None = None) -> np.ndarray:
+    """Log multipliers x (N, 21) in KEYS order -> measurements (N, 21) mm (hulls: per-body
+    hull hints, `Measurer.measure_proxies`)."""
     p = np.ones((x.shape[0], len(PARAMS)))
     # exp(log(bound)) can round past the bound (exp(log(10)) > 10), which the body refuses.
     p[:, _COLUMN] = np.clip(np.exp(x), _BOUNDS[0], _BOUNDS[1])
-    return ev(p, girth)
+    return ev(p, girth, hulls)
 
 
-def _jacobian(ev: _Proxies, x: np.ndarray) -> np.ndarray:
+def _jacobian(ev: _Proxies, x: np.ndarray, hulls: dict[int, np.ndarray] | None = None
+              ) -> np.ndarray:
     """(N, 21, 21) d log measurement_i / d log multiplier_j at x (N, 21), by central
-    differences."""
+    differences (hulls: the bodies' own at x, hints for the nudged copies)."""
     n, k = x.shape
     xs = np.repeat(x[:, None, :], 2 * k, axis=1)
     for j in range(k):
         xs[:, 2 * j, j] += DIFF_STEP
         xs[:, 2 * j + 1, j] -= DIFF_STEP
-    v = np.log(_measure(ev, xs.reshape(-1, k))).reshape(n, 2 * k, k)
+    near = None if hulls is None else {c: np.repeat(h, 2 * k, axis=0) for c, h in hulls.items()}
+    v = np.log(_measure(ev, xs.reshape(-1, k), hulls=near)).reshape(n, 2 * k, k)
     return np.swapaxes((v[:, 0::2] - v[:, 1::2]) / (2.0 * DIFF_STEP), 1, 2)
 
 
@@ -298,16 +303,18 @@ def _linear_reach(model: BodyModel, target: np.ndarray) -> tuple[np.ndarray, np.
     return np.exp(x), aim
 
 
-def _newton(ev: _Proxies, x: np.ndarray, goal: np.ndarray, iterations: int) -> np.ndarray:
+def _newton(ev: _Proxies, x: np.ndarray, goal: np.ndarray, iterations: int
+            ) -> tuple[np.ndarray, dict[int, np.ndarray]]:
     """Newton with exact (difference) Jacobians for one body: x (1, 21) log multipliers,
-    goal (1, 21) log targets. Returns the last x."""
+    goal (1, 21) log targets. Returns the last x and its hulls (`Measurer.hull_hints`)."""
+    hulls = ev.measurer.hull_hints(1)
     for _ in range(iterations):
-        f = np.log(_measure(ev, x)) - goal
+        f = np.log(_measure(ev, x, hulls=hulls)) - goal
         if np.abs(f).max() < 1e-9:
             break
-        step = -np.linalg.lstsq(_jacobian(ev, x)[0], f[0], rcond=None)[0]
+        step = -np.linalg.lstsq(_jacobian(ev, x, hulls)[0], f[0], rcond=None)[0]
         x = x + step * min(1.0, MAX_STEP / max(np.abs(step).max(), 1e-300))
-    return x
+    return x, hulls
 
 
 def _levenberg_broyden(f, x: np.ndarray, jac: np.ndarray, j0: np.ndarray,
@@ -381,17 +388,26 @@ def _solve(model: BodyModel, target: np.ndarray, tol: float, max_iter: int
     ev64 = _Proxies(model, np.float64)
     ev = _Proxies(model, np.float32)
     start = np.zeros((1, k))
+    hulls = model.measurer.hull_hints(1)
     if n > 1:
-        start = np.clip(_newton(ev64, start, goal.mean(axis=0, keepdims=True), MEAN_NEWTON),
-                        lo, hi)
-    j0 = _jacobian(ev64, start)[0] if n > 1 else template_jacobian(model)
+        start, hulls = _newton(ev64, start, goal.mean(axis=0, keepdims=True), MEAN_NEWTON)
+        start = np.clip(start, lo, hi)
+    j0 = _jacobian(ev64, start, hulls)[0] if n > 1 else template_jacobian(model)
     # Each body's first guess: the mean body moved by the linear model there (start solves
     # the mean target, so r(start) for body i is the mean's log target minus its own).
     mean = goal.mean(axis=0, keepdims=True)
     x = np.clip(start + (goal - mean) @ np.linalg.pinv(j0).T, lo, hi)
 
+    # Each body's girth hulls from its last evaluation (at first the mean body's): steps are
+    # small, so they mostly still are its hulls, which saves the full hull computation.
+    hulls = {c: np.repeat(h, n, axis=0) for c, h in hulls.items()}
+
     def f(xs: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        return np.log(_measure(ev, xs)) - goal[rows]
+        h = {k: a[rows] for k, a in hulls.items()}
+        m = _measure(ev, xs, hulls=h)
+        for k, a in hulls.items():
+            a[rows] = h[k]
+        return np.log(m) - goal[rows]
 
     x, r, iterations = _levenberg_broyden(f, x, np.repeat(j0[None], n, axis=0), j0, target,
                                           tol, max_iter)

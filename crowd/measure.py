@@ -61,112 +61,124 @@ def _turn_eps(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return HULL_TURN_ULPS * np.finfo(x.dtype).eps * size * size
 
 
-def _graham(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Graham's scan on every row at once.
+def _cyclic_neighbours(alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(B, K) bool -> (prev, next) (B, K) int64: the nearest alive entry before and after each
+    entry in its row, cyclically (each row has one), as flat indices into a (B, K) array (for
+    `take`, much cheaper than take_along_axis)."""
+    b, k = alive.shape
+    col = np.arange(k)
+    last = np.maximum.accumulate(np.where(alive, col, -1), axis=1)     # alive at or before
+    first = np.minimum.accumulate(np.where(alive, col, k)[:, ::-1], axis=1)[:, ::-1]
+    prev = np.concatenate([last[:, -1:], last[:, :-1]], axis=1)
+    prev = np.where(prev < 0, last[:, -1:], prev)
+    nxt = np.concatenate([first[:, 1:], first[:, :1]], axis=1)
+    nxt = np.where(nxt >= k, first[:, :1], nxt)
+    row = k * np.arange(b)[:, None]
+    return prev + row, nxt + row
 
-    x, y : (B, K) float, each row sorted counter-clockwise about a point inside its hull.
-    Returns (perimeter (B,), stack (B, K + 1) int64 columns of the hull vertices in order, top
-    (B,) int64): stack[b, :top[b]] is row b's hull, stack[b, top[b]] its first vertex again.
 
-    Each row starts at its lexicographically greatest point (a hull vertex) and pushes the
-    others in order, first popping every stack top that would not make a left turn. The
-    Python loop runs over the K columns and the pops; each step is vectorised over the rows that
-    still pop.
+def _peel(x: np.ndarray, y: np.ndarray, alive: np.ndarray
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """Convex hulls of star-shaped polygons, every row at once.
+
+    x, y : (B, K) float, each row sorted counter-clockwise about a point c inside its hull
+        (at equal angles nearest first); alive (B, K) bool, the points that may be hull
+        vertices (at least every hull vertex; all, when nothing is known).
+    Returns (perimeter (B,), alive (B, K) bool: the hull's vertices, in the rows' order).
+
+    Sklansky's observation, done in parallel: in such a polygon a vertex where the boundary
+    turns right lies in the triangle (c, its neighbours), so it is no hull vertex and can go,
+    and so can a vertex in line between its neighbours. Each round removes all of them in
+    every row at once, and rows stop when none is left: what remains turns left everywhere,
+    winds once round c, and is the hull. A copy of its predecessor goes only if that one is
+    not going too, so that of two copies of a hull vertex one stays. A convex stretch hidden in
+    a dent loses only its end points each round, so start with `alive` as small as is known.
     """
     b, k = x.shape
-    start = np.lexsort((y, x), axis=-1)[:, -1]
-    cols = (np.arange(k)[None] + start[:, None]) % k
-    x = np.take_along_axis(x, cols, axis=1)                       # column 0 is the start
-    y = np.take_along_axis(y, cols, axis=1)
-    eps = _turn_eps(x, y)
-    stack = np.zeros((b, k + 1), dtype=np.int64)
-    top = np.zeros(b, dtype=np.int64)
-    everyone = np.arange(b)
-    for j in [*range(1, k), 0]:                                   # 0 again closes the loop
-        xj, yj = x[:, j], y[:, j]
-        rows = everyone[top >= 1]
-        while rows.size:
-            t = top[rows]
-            s1, s0 = stack[rows, t], stack[rows, t - 1]
-            ax, ay, bx, by = x[rows, s0], y[rows, s0], x[rows, s1], y[rows, s1]
-            ux, uy, vx, vy = bx - ax, by - ay, xj[rows] - bx, yj[rows] - by
-            turn = ux * vy - uy * vx
-            # Pop a right turn, or a point in line that lies between its neighbours (or on
-            # one); never the far end of a straight run the scan turns back along.
-            pop = (turn < -eps[rows]) | ((turn <= eps[rows]) & (ux * vx + uy * vy >= 0))
-            rows = rows[pop]
-            top[rows] -= 1
-            rows = rows[top[rows] >= 1]
-        top += 1
-        stack[everyone, top] = j
-    sx, sy = np.take_along_axis(x, stack, axis=1), np.take_along_axis(y, stack, axis=1)
-    dx, dy = np.diff(sx, axis=1), np.diff(sy, axis=1)
-    live = np.arange(k)[None] < top[:, None]
-    perimeter = np.where(live, np.sqrt(dx * dx + dy * dy), 0.0).sum(axis=1)
-    return perimeter, np.take_along_axis(cols, stack, axis=1), top
+    eps = _turn_eps(x, y)[:, None]
+    alive = alive.copy()
+    rows = np.arange(b)
+    while rows.size:
+        a, xs, ys, e = alive[rows], x[rows], y[rows], eps[rows]
+        prev, nxt = _cyclic_neighbours(a)
+        ux, uy = xs - xs.take(prev), ys - ys.take(prev)
+        vx, vy = xs.take(nxt) - xs, ys.take(nxt) - ys
+        turn = ux * vy - uy * vx
+        right = a & (turn < -e)
+        flat = a & ~right & (turn <= e) & (ux * vx + uy * vy >= 0)
+        apart = ux * ux + uy * uy > e                 # not a copy of its predecessor
+        pop = right | (flat & (apart | ~(right | flat).take(prev)))
+        alive[rows] = a & ~pop
+        rows = rows[pop.any(axis=1)]
+    _, nxt = _cyclic_neighbours(alive)
+    dx, dy = x.take(nxt) - x, y.take(nxt) - y
+    return np.where(alive, np.sqrt(dx * dx + dy * dy), 0.0).sum(axis=1), alive
 
 
 def _hull_from_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Try a reference row's hull vertices as every row's hull.
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Try given hull vertices as each row's hull.
 
-    x, y : (B, K) float in the reference's cyclic order; hint : (K,) bool, at least 3 set.
-    Returns (perimeter (B,), ok (B,) bool). Where ok, the hinted points form a convex polygon Q
-    that winds once counter-clockwise round the row's centroid c, and every other point lies in
-    the triangle (c, a, b) of the edge a -> b of Q it sits between in the cyclic order. Those
-    triangles tile Q, so Q holds every point and is the hull.
+    x, y : (B, K) float in a cyclic order round the rows' centroids (a slice loop's, or any
+        order a row's previous hull was found in); hint : (B, K) bool, at least 3 set per row.
+    Returns (perimeter (B,), ok (B,) bool, inside (B, K) bool). A point is inside when it is
+    no hint and lies in the triangle (c, a, b) of the row's centroid c and the hinted points a,
+    b it sits between in the cyclic order: c is inside the hull, so such a point is not a hull
+    vertex whatever else holds. Where ok, the hinted points form a convex polygon Q that winds
+    once counter-clockwise round c and every other point is inside; those triangles tile Q, so
+    Q holds every point and is the hull, of the perimeter returned.
     """
-    hv = np.nonzero(hint)[0]
-    rest = np.nonzero(~hint)[0]
     eps = _turn_eps(x, y)[:, None]
-    cx, cy = x.mean(axis=1, keepdims=True), y.mean(axis=1, keepdims=True)
-    ax, ay = x[:, hv] - cx, y[:, hv] - cy                         # (B, H) vertices about c
-    bx, by = np.roll(ax, -1, axis=1), np.roll(ay, -1, axis=1)     # each edge's far end
-    ex, ey = bx - ax, by - ay
-    turn = ex * np.roll(ey, -1, axis=1) - ey * np.roll(ex, -1, axis=1)
-    ea = ex * ay - ey * ax                                        # e x a: c is left of a -> b
-    ok = (turn >= -eps).all(axis=1) & (ea <= eps).all(axis=1)     # iff e x (c - a) >= 0
-    # ... and once round c: all turns left with c inside also holds for a pentagram.
-    ok &= np.abs(np.arctan2(ax * by - ay * bx, ax * bx + ay * by).sum(axis=1)
-                 - 2.0 * np.pi) < np.pi
-    if rest.size:
-        # The Q edge each other point sits after (points before the first vertex: the last).
-        edge = (np.searchsorted(hv, rest) - 1) % hv.size
-        px, py = x[:, rest] - cx, y[:, rest] - cy                 # (B, K - H)
-        ax, ay, bx, by, ea = (v[:, edge] for v in (ax, ay, bx, by, ea))
-        inside = ax * py - ay * px >= -eps                        # left of c -> a
-        inside &= px * by - py * bx >= -eps                       # left of b -> c
-        inside &= (bx - ax) * py - (by - ay) * px - ea >= -eps    # left of a -> b
-        ok &= inside.all(axis=1)
-    return np.sqrt(ex * ex + ey * ey).sum(axis=1), ok
+    px, py = x - x.mean(axis=1, keepdims=True), y - y.mean(axis=1, keepdims=True)
+    prev, nxt = _cyclic_neighbours(hint)
+    ax, ay, bx, by = px.take(prev), py.take(prev), px.take(nxt), py.take(nxt)
+    # At a hinted point p: its edges a -> p -> b turn left and keep c on their left.
+    ux, uy, vx, vy = px - ax, py - ay, bx - px, by - py
+    vertex_ok = (ux * vy - uy * vx >= -eps) & (vx * py - vy * px <= eps)
+    # ... and the edges wind once round c (all turns left with c inside also holds for a
+    # pentagram): with c on their left, edges cross the ray from c along +x upwards only, so
+    # the winding number is the count of edges that cross the line y = 0 upwards.
+    winding = np.count_nonzero(hint & (py < 0) & (by >= 0), axis=1)
+    ok = np.where(hint, vertex_ok, True).all(axis=1) & (winding == 1)
+    inside = ~hint & (ax * py - ay * px >= -eps)                  # left of c -> a
+    inside &= px * by - py * bx >= -eps                           # left of b -> c
+    inside &= (bx - ax) * (py - ay) - (by - ay) * (px - ax) >= -eps  # left of a -> b
+    ok &= (hint | inside).all(axis=1)
+    return np.where(hint, np.sqrt(vx * vx + vy * vy), 0.0).sum(axis=1), ok, inside
 
 
 def hull_perimeter_xy(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None = None
                       ) -> tuple[np.ndarray, np.ndarray]:
-    """`convex_hull_perimeter` on coordinate planes: x, y (B, K) float -> (perimeter (B,),
-    on_hull (B, K) bool), in the dtype of x."""
+    """`convex_hull_perimeter` on coordinate planes: x, y (B, K) float, hint None, (K,) or
+    (B, K) bool -> (perimeter (B,), on_hull (B, K) bool), in the dtype of x."""
     b, k = x.shape
     perimeter = np.zeros(b, dtype=x.dtype)
     on_hull = np.zeros((b, k), dtype=bool)
     todo = np.ones(b, dtype=bool)
-    if hint is not None and int(np.count_nonzero(hint)) >= 3:
-        per, ok = _hull_from_hint(x, y, hint)
-        perimeter[ok] = per[ok]
-        on_hull[ok] = hint
-        todo = ~ok
+    start = np.ones((b, k), dtype=bool)          # points that may be hull vertices
+    if hint is not None:
+        hint = np.broadcast_to(np.asarray(hint, dtype=bool), (b, k))
+        hinted = np.count_nonzero(hint, axis=1) >= 3
+        if hinted.any():
+            per, ok, inside = _hull_from_hint(x[hinted], y[hinted], hint[hinted])
+            rows = np.nonzero(hinted)[0]
+            perimeter[rows[ok]] = per[ok]
+            on_hull[rows[ok]] = hint[rows[ok]]
+            todo[rows[ok]] = False
+            start[rows] = ~inside
     if todo.any():
-        # In float64 whatever the input: the scan's decisions cascade, and a float32 rounding
-        # that flips one (a near-straight turn in a thin slice) would cost more than a bit.
+        # In float64 whatever the input: one rounding that flips a near-straight turn in a thin
+        # slice would cost more than the bit.
         sx, sy = x[todo].astype(np.float64), y[todo].astype(np.float64)
         dx, dy = sx - sx.mean(axis=1, keepdims=True), sy - sy.mean(axis=1, keepdims=True)
         # By angle about the centroid; at equal angles nearest first.
         order = np.lexsort((dx * dx + dy * dy, np.arctan2(dy, dx)), axis=-1)
-        per, stack, top = _graham(np.take_along_axis(sx, order, axis=1),
-                                  np.take_along_axis(sy, order, axis=1))
+        per, alive = _peel(np.take_along_axis(sx, order, axis=1),
+                           np.take_along_axis(sy, order, axis=1),
+                           np.take_along_axis(start[todo], order, axis=1))
         perimeter[todo] = per
-        r, i = np.nonzero(np.arange(k + 1)[None] < top[:, None])  # live stack entries
-        flags = np.zeros((sx.shape[0], k), dtype=bool)
-        flags[r, order[r, stack[r, i]]] = True
+        flags = np.zeros(alive.shape, dtype=bool)
+        np.put_along_axis(flags, order, alive, axis=1)
         on_hull[todo] = flags
     return perimeter, on_hull
 
@@ -176,12 +188,13 @@ def convex_hull_perimeter(points: np.ndarray, hint: np.ndarray | None = None
     """Perimeter of the convex hull of each row of 2-D points, all rows at once.
 
     points : (B, K, 2) float, K >= 1, any order; duplicates and collinear points allowed.
-    hint : optional (K,) bool, the hull vertices of a reference row whose points are in the same
-        counter-clockwise cyclic order (the template's slice loop, of which `points` are deformed
-        copies). Rows whose hull those vertices provably are (`_hull_from_hint`) take a few array
-        operations; the others, and all rows without a hint, go through Graham's scan (sorting by
-        angle about the centroid, which lies inside the hull), so the result never depends on the
-        hint, only the time does.
+    hint : optional (K,) or (B, K) bool, hull vertices to try: those of a reference row whose
+        points are in the same counter-clockwise cyclic order (the template's slice loop, of
+        which `points` are deformed copies), or each row's own from a similar earlier set.
+        Rows whose hull they provably are (`_hull_from_hint`) take a few array operations; the
+        others, and all rows without a hint, are sorted by angle about their centroid (which
+        lies inside the hull) and peeled (`_peel`), starting from the points the hint does not
+        already prove inside. The result never depends on the hint, only the time does.
     Returns (perimeter (B,), on_hull (B, K) bool: the hull's vertices; a point on a hull edge may
         or may not be flagged, which does not change the perimeter). float64 unless points are
         float32.
@@ -192,8 +205,9 @@ def convex_hull_perimeter(points: np.ndarray, hint: np.ndarray | None = None
     dtype = np.float32 if p.dtype == np.float32 else np.float64
     if hint is not None:
         hint = np.asarray(hint, dtype=bool)
-        if hint.shape != (p.shape[1],):
-            raise ValueError(f"hint must be ({p.shape[1]},) bool, got {hint.shape}")
+        if hint.shape not in ((p.shape[1],), p.shape[:2]):
+            raise ValueError(f"hint must be ({p.shape[1]},) or {p.shape[:2]} bool, got "
+                             f"{hint.shape}")
     return hull_perimeter_xy(np.ascontiguousarray(p[..., 0], dtype=dtype),
                              np.ascontiguousarray(p[..., 1], dtype=dtype), hint)
 
@@ -403,9 +417,22 @@ class Measurer:
         out = self.measure_proxies(p[:, self.vertices], girth=girth)
         return out[0] if one else out
 
-    def measure_proxies(self, proxy_positions: np.ndarray, girth: str = "hull") -> np.ndarray:
+    def hull_hints(self, n: int) -> dict[int, np.ndarray]:
+        """Per-body hull hints for `measure_proxies`: {landmark column: (n, K) bool}, every
+        girth's template hull for each of n bodies."""
+        return {k: np.repeat(p.hint[None], n, axis=0) for k, p in enumerate(self.programs)
+                if isinstance(p, Girth)}
+
+    def measure_proxies(self, proxy_positions: np.ndarray, girth: str = "hull",
+                        hulls: dict[int, np.ndarray] | None = None) -> np.ndarray:
         """`measure` on the proxy vertices alone: (N, U, 3) positions of `vertices` -> (N, 21)
-        mm. What a fitting loop deforms and measures instead of whole bodies."""
+        mm. What a fitting loop deforms and measures instead of whole bodies.
+
+        hulls : optional per-body hints (`hull_hints`), each body's girth hulls from an
+            earlier measurement of a similar body (a fit's previous step), tried instead of
+            the template's; overwritten with this measurement's. Only the time depends on
+            them.
+        """
         x = np.asarray(proxy_positions)
         if x.ndim != 3 or x.shape[1:] != (self.vertices.shape[0], 3):
             raise MeasureError(f"{self.template}: proxy positions are {x.shape}, expected "
@@ -416,9 +443,17 @@ class Measurer:
         n = x.shape[0]
         out = np.zeros((n, len(self.programs)))
         step = max(1, CHUNK_POINTS // max(1, self.vertices.shape[0] + self.edge_r.shape[0]))
+        if hulls is not None:
+            for k, h in hulls.items():
+                prog = self.programs[k]
+                if not isinstance(prog, Girth) or h.shape != (n, prog.points.shape[0]):
+                    raise MeasureError(f"{self.template}: hull hints for column {k} must be "
+                                       f"(N, K) bool of a girth (hull_hints)")
         for lo in range(0, n, step):
             xs = np.ascontiguousarray(np.moveaxis(x[lo:lo + step], 2, 0), dtype=dtype)
-            out[lo:lo + step] = self._measure_chunk(xs, girth)
+            out[lo:lo + step] = self._measure_chunk(
+                xs, girth, {} if hulls is None else {k: h[lo:lo + step]
+                                                     for k, h in hulls.items()})
         return out
 
     # -- evaluation on one chunk, coordinate-major (3, n, ...) --------------------------------
@@ -446,7 +481,8 @@ class Measurer:
             return a[..., ids[0]:ids[-1] + 1]
         return np.take(a, ids, axis=-1)
 
-    def _measure_chunk(self, xs: np.ndarray, girth: str) -> np.ndarray:
+    def _measure_chunk(self, xs: np.ndarray, girth: str, hulls: dict[int, np.ndarray]
+                       ) -> np.ndarray:
         pts = self._points(xs)
         anc = self._anchors(xs)
         up = anc[:, :, self.anchor("head")] - 0.5 * (anc[:, :, self.anchor("foot_l")]
@@ -459,7 +495,7 @@ class Measurer:
         height = np.einsum("dnp,dn->np", pts, up)                     # (n, P) along up
         out = np.zeros((xs.shape[1], len(self.programs)))
         for k, prog in enumerate(self.programs):
-            out[:, k] = self._run(prog, pts, anc, height, up, left, girth)
+            out[:, k] = self._run(prog, pts, anc, height, up, left, girth, hulls.get(k))
         return out * MM_PER_M
 
     def _level(self, lv: Level, anc: np.ndarray, height: np.ndarray,
@@ -470,9 +506,14 @@ class Measurer:
         return {"max": h.max, "min": h.min, "mean": h.mean}[lv.reduce](axis=1)
 
     def _run(self, prog: Program, pts: np.ndarray, anc: np.ndarray, height: np.ndarray,
-             up: np.ndarray, left: np.ndarray, girth: str) -> np.ndarray:
+             up: np.ndarray, left: np.ndarray, girth: str, hull: np.ndarray | None
+             ) -> np.ndarray:
         if isinstance(prog, Girth):
-            return _loop_girth(self._cols(pts, prog.points), prog.hint, girth)
+            if hull is None or girth != "hull":
+                return _loop_girth(self._cols(pts, prog.points), prog.hint, girth)
+            per, hull[...] = hull_perimeter_xy(*plane_coordinates(self._cols(pts, prog.points)),
+                                               hull)
+            return per
         if isinstance(prog, Curve):
             d = np.diff(self._cols(pts, prog.points), axis=2)
             seg = np.sqrt((d * d).sum(axis=0))                         # (n, K - 1)

@@ -20,7 +20,12 @@ from scipy.spatial import ConvexHull
 from crowd import gltf_io, landmarks
 from crowd.cli import main
 from crowd.landmarks import KEYS, LANDMARKS, LandmarkError, analyse, section
-from crowd.measure import MeasureError, convex_hull_perimeter, loop_girth
+from crowd.measure import (
+    MeasureError,
+    convex_hull_perimeter,
+    loop_girth,
+    plane_coordinates,
+)
 from crowd.template import Template
 from crowd.transforms import quat_from_axis_angle, quat_to_matrix
 from helpers import cylinder_chain
@@ -112,7 +117,10 @@ def test_hull_perimeter_matches_scipy(kind):
             hint[ConvexHull(p[0]).vertices] = True  # row 0's hull, a wrong guess for the others
         except Exception:
             hint = None
-        for h in (None, hint):
+        # Per-row hints, some wrong: the points' own (scrambled) order, at random.
+        rows = rng.random((16, k)) < 0.5
+        rows[:, :3] = True
+        for h in (None, hint, rows):
             per, on = convex_hull_perimeter(p, hint=h)
             np.testing.assert_allclose(per, ref, rtol=1e-12, atol=1e-12)
             for q, flags in zip(p, on, strict=True):  # every true hull vertex is flagged
@@ -137,6 +145,39 @@ def test_hull_hint_shortcut_is_exact_on_deformed_copies():
     copies[-1] = copies[-1][rng.permutation(80)]
     per, _ = convex_hull_perimeter(copies, hint=hint)
     np.testing.assert_allclose(per, [_scipy_perimeter(q) for q in copies], rtol=1e-12)
+
+
+def test_hull_hint_shortcut_refuses_a_pentagram():
+    """A pentagon's corners hinted in pentagram order turn left everywhere with the centre on
+    the left of every edge, but wind twice round it: not the hull."""
+    a = 2 * np.pi * np.array([0, 2, 4, 1, 3]) / 5
+    star = np.stack([np.cos(a), np.sin(a)], -1)[None]
+    per, _ = convex_hull_perimeter(star, hint=np.ones(5, bool))
+    assert per[0] == pytest.approx(10 * np.sin(np.pi / 5), rel=1e-12)
+
+
+def test_per_body_hulls_change_nothing_but_time(makehuman_female):
+    """measure_proxies with per-body hull hints (the template's, then each body's own from the
+    call before, as a fit passes them) gives what it gives without, and leaves in the hints
+    every body's hull vertices."""
+    t, m = makehuman_female
+    rng = np.random.default_rng(2)
+    p = t.positions[m.vertices].astype(np.float64)
+    bodies = p[None] * rng.uniform(0.85, 1.15, (5, 1, 3)) + rng.normal(0, 0.002, (5, *p.shape))
+    plain = m.measure_proxies(bodies)
+    hulls = m.hull_hints(5)
+    assert all(h.shape == (5, m.programs[k].points.size) for k, h in hulls.items())
+    np.testing.assert_allclose(m.measure_proxies(bodies, hulls=hulls), plain, rtol=1e-14)
+    moved = bodies * [1.01, 1.0, 0.98]
+    np.testing.assert_allclose(m.measure_proxies(moved, hulls=hulls), m.measure_proxies(moved),
+                               rtol=1e-14)
+    pts = m._points(np.ascontiguousarray(np.moveaxis(moved, 2, 0)))
+    for k, h in hulls.items():   # each body's hint now holds its hull's vertices
+        x, y = plane_coordinates(pts[:, :, m.programs[k].points])
+        for q, flags in zip(np.stack([x, y], -1), h, strict=True):
+            assert _scipy_perimeter(q[flags]) == pytest.approx(_scipy_perimeter(q), rel=1e-12)
+    with pytest.raises(MeasureError, match="hull hints"):
+        m.measure_proxies(bodies, hulls={0: np.ones((4, 3), bool)})
 
 
 def test_hull_rejects_bad_shapes():
