@@ -116,12 +116,14 @@ def _peel(x: np.ndarray, y: np.ndarray, alive: np.ndarray
 
 
 def _hull_from_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Try given hull vertices as each row's hull.
 
     x, y : (B, K) float in a cyclic order round the rows' centroids (a slice loop's, or any
         order a row's previous hull was found in); hint : (B, K) bool, at least 3 set per row.
-    Returns (perimeter (B,), ok (B,) bool, inside (B, K) bool). A point is inside when it is
+    Returns (perimeter (B,), ok (B,) bool, inside (B, K) bool, hint (B, K) bool: the hint
+    less copies of their hinted predecessor, within HULL_TURN_ULPS of the slice's size, whose
+    zero edges would hide a turn; they join the other points). A point is inside when it is
     no hint and lies in the triangle (c, a, b) of the row's centroid c and the hinted points a,
     b it sits between in the cyclic order: c is inside the hull, so such a point is not a hull
     vertex whatever else holds. Where ok, the hinted points form a convex polygon Q that winds
@@ -131,10 +133,19 @@ def _hull_from_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
     eps = _turn_eps(x, y)[:, None]
     px, py = x - x.mean(axis=1, keepdims=True), y - y.mean(axis=1, keepdims=True)
     prev, nxt = _cyclic_neighbours(hint)
+    ux, uy = px - px.take(prev), py - py.take(prev)
+    copy = hint & (ux * ux + uy * uy <= HULL_TURN_ULPS * np.finfo(x.dtype).eps * eps)
+    if copy.any():
+        hint = hint & ~copy
+        prev, nxt = _cyclic_neighbours(hint)
+        ux, uy = px - px.take(prev), py - py.take(prev)
     ax, ay, bx, by = px.take(prev), py.take(prev), px.take(nxt), py.take(nxt)
-    # At a hinted point p: its edges a -> p -> b turn left and keep c on their left.
-    ux, uy, vx, vy = px - ax, py - ay, bx - px, by - py
-    vertex_ok = (ux * vy - uy * vx >= -eps) & (vx * py - vy * px <= eps)
+    # At a hinted point p: its edges a -> p -> b turn left (or go straight on, never back)
+    # and keep c on their left.
+    vx, vy = bx - px, by - py
+    turn = ux * vy - uy * vx
+    vertex_ok = ((turn > eps) | ((turn >= -eps) & (ux * vx + uy * vy >= 0))) & (
+        vx * py - vy * px <= eps)
     # ... and the edges wind once round c (all turns left with c inside also holds for a
     # pentagram): with c on their left, edges cross the ray from c along +x upwards only, so
     # the winding number is the count of edges that cross the line y = 0 upwards.
@@ -144,7 +155,7 @@ def _hull_from_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
     inside &= px * by - py * bx >= -eps                           # left of b -> c
     inside &= (bx - ax) * (py - ay) - (by - ay) * (px - ax) >= -eps  # left of a -> b
     ok &= (hint | inside).all(axis=1)
-    return np.where(hint, np.sqrt(vx * vx + vy * vy), 0.0).sum(axis=1), ok, inside
+    return np.where(hint, np.sqrt(vx * vx + vy * vy), 0.0).sum(axis=1), ok, inside, hint
 
 
 def hull_perimeter_xy(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None = None
@@ -160,10 +171,13 @@ def hull_perimeter_xy(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None = No
         hint = np.broadcast_to(np.asarray(hint, dtype=bool), (b, k))
         hinted = np.count_nonzero(hint, axis=1) >= 3
         if hinted.any():
-            per, ok, inside = _hull_from_hint(x[hinted], y[hinted], hint[hinted])
+            per, ok, inside, used = _hull_from_hint(x[hinted], y[hinted], hint[hinted])
             rows = np.nonzero(hinted)[0]
             perimeter[rows[ok]] = per[ok]
-            on_hull[rows[ok]] = hint[rows[ok]]
+            on_hull[rows[ok]] = used[ok]
+            # Less its copies: a point proven inside at its copy's corner needs that copy kept.
+            hint = hint.copy()
+            hint[rows] = used
             todo[rows[ok]] = False
             start[rows] = ~inside
     if todo.any():
@@ -173,9 +187,22 @@ def hull_perimeter_xy(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None = No
         dx, dy = sx - sx.mean(axis=1, keepdims=True), sy - sy.mean(axis=1, keepdims=True)
         # By angle about the centroid; at equal angles nearest first.
         order = np.lexsort((dx * dx + dy * dy, np.arctan2(dy, dx)), axis=-1)
-        per, alive = _peel(np.take_along_axis(sx, order, axis=1),
-                           np.take_along_axis(sy, order, axis=1),
-                           np.take_along_axis(start[todo], order, axis=1))
+        ox, oy = np.take_along_axis(sx, order, axis=1), np.take_along_axis(sy, order, axis=1)
+        live = np.take_along_axis(start[todo], order, axis=1)
+        per, alive = np.zeros(ox.shape[0]), np.zeros_like(live)
+        rest = np.ones(ox.shape[0], dtype=bool)
+        if hint is not None:
+            # A right hint also fails where the loop's order is not its points' order by angle
+            # (a slice that is not star-shaped about its centroid): try it in that order.
+            oh = np.take_along_axis(hint[todo], order, axis=1)
+            again = np.nonzero(np.count_nonzero(oh, axis=1) >= 3)[0]
+            if again.size:
+                per2, ok, inside, used = _hull_from_hint(ox[again], oy[again], oh[again])
+                per[again[ok]], alive[again[ok]] = per2[ok], used[ok]
+                rest[again[ok]] = False
+                live[again] &= ~inside
+        if rest.any():
+            per[rest], alive[rest] = _peel(ox[rest], oy[rest], live[rest])
         perimeter[todo] = per
         flags = np.zeros(alive.shape, dtype=bool)
         np.put_along_axis(flags, order, alive, axis=1)
