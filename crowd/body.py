@@ -187,7 +187,10 @@ SIGMA_FRACTION = 0.25  # half-width W of the front/back blend, of the shorter cr
 # map's at least m.
 SHIFT_GAIN = 0.25
 SHIFT_MAX = 0.6
-CROTCH_CORE = 0.3      # psi_u is 1 within this fraction of the hip joints' half-spacing
+# psi_u is 1 within this fraction of the hip joints' half-spacing. 0: it fades from the
+# midline, over the whole half-spacing; from 0.3 it fell so steeply that the crotch shift of deep
+# buttocks (up to 19 cm) turned faces over under them (6 of 1,000 ANSUR II-like men).
+CROTCH_CORE = 0.0
 MIN_KNOT_GAP = 0.05    # knots closer than this (t units, or this fraction of h-range) move apart
 BASIS_CHUNK = 4096     # vertices per block when building a whole template's basis
 SMOOTH_WIDTH = 0.03    # metres over which the deformation weights change, at least

@@ -31,19 +31,20 @@ set together), unless best_effort, which returns the nearest bodies found with t
 residuals instead (aiming at what the bounds allow, so one impossible key does not drag the
 rest of the body along).
 
-What the mannequins cannot reach: the two crotch curves (front and back lower torso). Their
-split is the curve's lowest point, which on the mannequins lies at the back of a flat seat, and
-the back curve follows the gluteal cleft where ANSUR's tape bridges it, so the templates' back
-curve is 100 mm shorter than ANSUR II's mean (-3.2 to -3.6 SD) and their front one 25-35 mm
-longer; the belly, buttock and crotch-shift fields have to make up the difference. Out of reach:
-subjects whose front curve is shorter than the crotch-to-waist rise (waist_height -
+What the mannequins cannot reach: the two crotch curves (front and back lower torso) for some
+subjects. Their split is the curve's lowest point, in the seat between the legs 7 mm (man) and
+52 mm (woman) behind the hip joints, and the back curve follows the gluteal cleft where
+ANSUR's tape bridges it, so the templates' back curve is 75-100 mm shorter than ANSUR II's
+mean (-2.6 to -3.6 SD); the belly, buttock and crotch-shift fields make up the difference. Out
+of reach: subjects whose front curve is shorter than the crotch-to-waist rise (waist_height -
 inside_leg), 5% of ANSUR II men and 0.6% of the women, a contradiction by this definition
 (ANSUR's crotch point is not the curve's lowest point), which fit() refuses without
-best_effort. The seat between the legs, which the front curve crosses, scales with the belly's
-depth and the buttocks' underside reaches back with the crotch shift (crowd.body's lower-torso
-profile), yet of 1,000 random subjects about one man in five and 2% of the women ask for a
-split of the two curves that the mannequins' flat seat cannot make within 1 mm; the solver's
-compromise leaves their residual on the trunk's keys (hip, waist, both curves).
+best_effort, and about as many men again whose front curve is less than ~10 mm longer than the
+rise: the front curve has to cross the front of the seat to reach its lowest point. The seat
+between the legs scales with the belly's depth and the buttocks' underside reaches back with
+the crotch shift (crowd.body's lower-torso profile). Of 1,000 random subjects about one man in
+ten and 2.5% of the women are left out of reach within 1 mm; the solver's compromise leaves
+their residual on the trunk's keys (hip, waist, both curves).
 """
 
 from __future__ import annotations

@@ -273,12 +273,16 @@ def _body(sex: str, m: dict[str, float], skel: Skeleton, gain: dict[str, float])
                              rows[:, 4:6]])
     torso = leaf("torso", _sweep((0, y0, 0), (0, y1, 0), (0, 0, 1), trows, cap0=dome))
 
-    # Buttocks and bust (pecs): ellipsoids blended into the torso.
+    # Buttocks and bust (pecs): ellipsoids blended into the torso. The man's buttocks end at
+    # the crotch: 2 cm lower, they made the back of the seat between the legs its lowest
+    # point, 35 mm behind the hip joints instead of 7 mm; that point splits the front and back
+    # crotch curves (crowd.landmarks), and a split that far back left the front curve too long
+    # for a fifth of ANSUR II's men. (The woman's seat gains nothing from it.)
     if female:
         butt = sdf.Ellipsoid((0.068, yb + 0.02, -0.07), np.array((0.085, 0.095, 0.078)) * gh)
         bust_c, bust_r = (0.084, ych - 0.012, 0.074), (0.062, 0.058, 0.044)
     else:
-        butt = sdf.Ellipsoid((0.064, yb + 0.025, -0.07), np.array((0.078, 0.088, 0.068)) * gh)
+        butt = sdf.Ellipsoid((0.064, yb + 0.045, -0.07), np.array((0.078, 0.088, 0.068)) * gh)
         bust_c, bust_r = (0.07, ych + 0.03, 0.085), (0.085, 0.065, 0.03)
     turn = np.radians(14.0)  # breasts and pecs face a little outward
     bust_axes = np.array([[np.cos(turn), 0, -np.sin(turn)], [0, 1, 0],

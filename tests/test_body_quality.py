@@ -1,8 +1,9 @@
 """Quality of the size deformation over 1,000 bodies across the ANSUR II range.
 
-The bodies: 1,000 sets of the 19 ANSUR II measurements drawn from a multivariate normal with
-the mean and covariance of ANSUR II's women (so each is a plausible body, not 19 independent
-dice), every measurement within +-3 SD, fitted on the female mannequin with best_effort
+The bodies: 500 women and 500 men, sets of the 19 ANSUR II measurements drawn from a
+multivariate normal with the mean and covariance of ANSUR II's women or men (so each is a
+plausible body, not 19 independent dice), every measurement within +-3 SD, fitted on the
+mannequin of their sex with best_effort
 (the few the mannequin cannot reach exactly are kept: they stress the deformation most).
 Each body is checked in its bind pose: no triangle turns over (face normal more than 90 deg
 from the template's), the feet rest on the floor, the analytic normals agree with the
@@ -20,7 +21,7 @@ from crowd.body import build_model, deform
 from crowd.fit import ansur2_rows, ansur2_targets, fit
 from crowd.resources import default_template_path
 
-BODIES = 1000
+BODIES = 500              # per sex
 CHUNK = 100
 FLOOR_TOL_MM = 1.0
 NORMAL_TOL_DEG = 5.0       # per body, 95 % of the vertices within this
@@ -30,9 +31,9 @@ pytestmark = pytest.mark.skipif(not (SHARED / "data" / "ansur2").is_dir(),
                                 reason="../shared/data/ansur2 not present (ANSUR II CSVs)")
 
 
-def sample_targets(n: int, seed: int) -> dict[str, np.ndarray]:
-    """n correlated ANSUR II women within +-3 SD on every key."""
-    real = ansur2_targets(ansur2_rows("female"))
+def sample_targets(sex: str, n: int, seed: int) -> dict[str, np.ndarray]:
+    """n correlated ANSUR II women or men within +-3 SD on every key."""
+    real = ansur2_targets(ansur2_rows(sex))
     keys = list(real)
     x = np.stack([real[k] for k in keys], axis=1)
     mean, cov, sd = x.mean(axis=0), np.cov(x.T), x.std(axis=0)
@@ -44,11 +45,11 @@ def sample_targets(n: int, seed: int) -> dict[str, np.ndarray]:
     return {k: out[:n, j] for j, k in enumerate(keys)}
 
 
-@pytest.fixture(scope="module")
-def quality():
-    tpl = gltf_io.load(default_template_path("female"))
+@pytest.fixture(scope="module", params=["female", "male"])
+def quality(request):
+    tpl = gltf_io.load(default_template_path(request.param))
     model = build_model(tpl)
-    fitted = fit(model, sample_targets(BODIES, seed=11), best_effort=True)
+    fitted = fit(model, sample_targets(request.param, BODIES, seed=11), best_effort=True)
     tri = tpl.triangles.astype(np.int64)
     p0 = tpl.positions.astype(np.float64)
     f0 = np.cross(p0[tri[:, 1]] - p0[tri[:, 0]], p0[tri[:, 2]] - p0[tri[:, 0]])
@@ -79,7 +80,8 @@ def quality():
                               np.percentile(angle, 95, axis=1), angle.max(axis=1),
                               (p[:, feet] @ up).min(axis=1) - model.floor], axis=1))
     q = np.concatenate(rows)
-    print(f"\n{BODIES} bodies ({fitted.converged.sum()} reached every target within 1 mm): "
+    print(f"\n{BODIES} {request.param} bodies ({fitted.converged.sum()} reached every target "
+          f"within 1 mm): "
           f"worst face-normal cosine {q[:, 0].min():.3f}; edge stretch {q[:, 1].min():.3f} .. "
           f"{q[:, 2].max():.3f} (99.9th percentile per body at most {q[:, 3].max():.3f}); "
           f"normals: worst body's 95th percentile {q[:, 4].max():.2f} deg, worst vertex "

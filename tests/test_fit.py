@@ -27,11 +27,11 @@ ANSUR = SHARED / "data" / "ansur2"
 needs_ansur = pytest.mark.skipif(not ANSUR.is_dir(),
                                  reason="../shared/data/ansur2 not present (ANSUR II CSVs)")
 # Share of ANSUR II subjects whose 19 measurements the mannequins reach within 1 mm: over
-# 1,000 random subjects 97.6% of the women and 79.1% of the men (60 here: 98.3% and 83.3%).
+# 1,000 random subjects 97.5% of the women and 89.6% of the men (60 here: 98.3% and 91.7%).
 # The rest ask for crotch curves the mannequins' lower torsos cannot make, 0.6% of the women
 # and 5.4% of the men even a front curve shorter than the crotch-to-waist rise (crowd.fit's
 # docstring, benchmarks/RESULTS.md).
-REACH = {"female": 0.95, "male": 0.8}
+REACH = {"female": 0.95, "male": 0.88}
 SUBJECTS = 60
 
 
