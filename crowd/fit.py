@@ -77,7 +77,9 @@ PELVIS_RANGE = (0.3, 2.0)
 # 0.1 the seat's edges across the depth shrink to 0.09 of their length; 0.15 keeps them longer.
 BELLY_RANGE = (0.15, 10.0)
 ACCURACY_MM = 1.0    # a fit is accepted when every key is this close to its target
-TOL_MM = 0.01        # the solver stops a body when every key is this close
+TOL_MM = 0.1         # the solver stops a body when every key is this close: a tenth of
+# ACCURACY_MM (float32 proxies agree with float64 meshes within 0.1 um), which saves most bodies
+# the step from 0.1 to 0.01 mm
 MAX_STEP = 0.4      # largest change of any log multiplier in one step (a factor of 1.5)
 MAX_ITERATIONS = 40
 MEAN_NEWTON = 6      # Newton iterations for the targets' mean body (converges in 4-5)
