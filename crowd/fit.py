@@ -14,12 +14,13 @@ multipliers against log measurements (girths are exactly linear there, lengths n
 
 1. Several bodies start from the solution for the targets' geometric mean (Newton with
    exact Jacobians by central differences, one body), each moved by the linear model there
-   towards its own targets; one body starts from the template.
+   towards its own targets, and (from CURVATURE_BODIES bodies on) by a quadratic model there
+   where that moves it little (`_Curvature`); one body starts from the template.
 2. Per body, Levenberg-Marquardt steps on a Jacobian started at the mean body's, moved by
-   its curvature there (`_Curvature`), and improved by Broyden's rank-one update after every
-   step (`_levenberg_broyden`); a body that stops making progress gets a fresh Jacobian,
-   measured the second time. Each multiplier stays within its bounds (the paper's [0.1, 10];
-   bones within [0.5, 2], the pelvis within [0.3, 2]).
+   its curvature, and improved by Broyden's rank-one update after every step
+   (`_levenberg_broyden`). Each multiplier stays within its bounds (the paper's [0.1, 10];
+   bones within [0.5, 2], the pelvis within [0.3, 2]); one at its bound that a step would
+   push out is held there.
 3. Bodies leave the iteration once every key is within TOL_MM, or when they stop improving;
    each iteration costs one deformation of the active bodies' proxies (a matrix product with
    the proxies' basis) and one measurement.
@@ -85,10 +86,6 @@ MAX_ITERATIONS = 40
 MEAN_NEWTON = 6      # Newton iterations for the targets' mean body (converges in 4-5)
 STALL = 0.02         # a body stops when |r| fell by less than this fraction ...
 STALL_STEPS = 4      # ... over this many steps (it cannot get closer: unreachable targets)
-SLOW = 0.5           # a body's Jacobian is renewed when |r| fell by less than this fraction
-# over STALL_STEPS steps, or after two refused steps in a row, at most RENEWALS times
-RENEWALS = 2
-RENEW_STEP = 1e-3    # difference step of a renewed Jacobian (float32 proxies: 1e-4 is noisy)
 MU_START = 1e-6     # Levenberg-Marquardt damping, relative to diag(J^T J): its floor ...
 MU_DOWN, MU_UP = 0.2, 8.0   # ... its change after a step that helped / did not ...
 MU_MAX = 1e4        # ... and where a body gives up
@@ -96,6 +93,8 @@ DIFF_STEP = 1e-4     # log-multiplier step of the central differences
 CURVATURE_STEP = 0.03  # difference step of the mean body's second derivatives (log multiplier)
 # ... measured from this many bodies on (they cost about 250 bodies' measurements)
 CURVATURE_BODIES = 100
+CURVATURE_NEWTON = 6     # Newton steps on the quadratic model for the first guesses ...
+CURVATURE_TRUST = 0.2    # ... kept where they move no log multiplier this far (a factor 1.22)
 RANGE_SLACK = 0.25   # a linear estimate of a multiplier this far past its bounds is out of
 # range (the estimate is only first order: nearer the bounds the solver decides)
 KEY_ID = {k: i for i, k in enumerate(KEYS)}
@@ -277,18 +276,18 @@ def _measure(ev: _Proxies, x: np.ndarray, girth: str = "hull",
     return ev(p, girth, hulls)
 
 
-def _jacobian(ev: _Proxies, x: np.ndarray, hulls: dict[int, np.ndarray] | None = None,
-              step: float = DIFF_STEP) -> np.ndarray:
+def _jacobian(ev: _Proxies, x: np.ndarray, hulls: dict[int, np.ndarray] | None = None
+              ) -> np.ndarray:
     """(N, 21, 21) d log measurement_i / d log multiplier_j at x (N, 21), by central
     differences (hulls: the bodies' own at x, hints for the nudged copies)."""
     n, k = x.shape
     xs = np.repeat(x[:, None, :], 2 * k, axis=1)
     for j in range(k):
-        xs[:, 2 * j, j] += step
-        xs[:, 2 * j + 1, j] -= step
+        xs[:, 2 * j, j] += DIFF_STEP
+        xs[:, 2 * j + 1, j] -= DIFF_STEP
     near = None if hulls is None else {c: np.repeat(h, 2 * k, axis=0) for c, h in hulls.items()}
     v = np.log(_measure(ev, xs.reshape(-1, k), hulls=near)).reshape(n, 2 * k, k)
-    return np.swapaxes((v[:, 0::2] - v[:, 1::2]) / (2.0 * step), 1, 2)
+    return np.swapaxes((v[:, 0::2] - v[:, 1::2]) / (2.0 * DIFF_STEP), 1, 2)
 
 
 def template_jacobian(model: BodyModel) -> np.ndarray:
@@ -335,8 +334,9 @@ class _Curvature:
     H comes from forward differences of CURVATURE_STEP, a step of the population's spread
     rather than an infinitesimal one, so it follows the curvature over the range the bodies
     span: one measurement of k (k + 3) / 2 + 1 bodies near the mean (its hulls, `hulls`, are
-    theirs too). A body's Broyden iteration starting from J(x) at its first guess instead of
-    j0 needs a fifth fewer measurements (ANSUR II women: 3,900 instead of 4,900 per 1,000).
+    theirs too). Starting each body's Broyden iteration from J(x) at its first guess instead
+    of j0, and from the quadratic model's guess where it is trusted, cuts the measurements a
+    fit needs by a third (ANSUR II women: 3,000 instead of 4,900 per 1,000 bodies).
     """
 
     def __init__(self, ev: _Proxies, start: np.ndarray, j0: np.ndarray,
@@ -355,14 +355,29 @@ class _Curvature:
         self.hess = np.zeros((k, k, k))
         self.hess[:, iu, ju] = ((fij - fi[iu] - fi[ju] + f0) / (h * h)).T
         self.hess[:, ju, iu] = self.hess[:, iu, ju]
-        self.start, self.j0 = start, j0
+        self.start, self.j0, self.f0 = start, j0, f0
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """(N, 21, 21) Jacobians at x (N, 21)."""
         return self.j0[None] + np.einsum("kij,nj->nki", self.hess, x - self.start)
 
+    def guess(self, goal: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Better first guesses than the linear model's x (N, 21) for log targets goal (N, 21):
+        Newton on the quadratic model f0 + j0 d + d^T H d / 2 (d = x - start), kept for the
+        bodies it moves less than CURVATURE_TRUST, near enough the mean for the model to hold
+        (farther, it misled some bodies into compromises when their targets are out of
+        reach)."""
+        lo, hi = np.log(_BOUNDS)
+        q = x
+        for _ in range(CURVATURE_NEWTON):
+            d = q - self.start
+            r = self.f0 + d @ self.j0.T + 0.5 * np.einsum("kij,ni,nj->nk", self.hess, d, d)
+            q = np.clip(q - np.linalg.solve(self(q), (r - goal)[..., None])[..., 0], lo, hi)
+        near = np.abs(q - x).max(axis=1, keepdims=True) < CURVATURE_TRUST
+        return np.where(near, q, x)
 
-def _levenberg_broyden(f, x: np.ndarray, jac: np.ndarray, renew,
+
+def _levenberg_broyden(f, x: np.ndarray, jac: np.ndarray,
                        scale_mm: np.ndarray, tol: float, max_iter: int
                        ) -> tuple[np.ndarray, np.ndarray, int]:
     """Levenberg-Marquardt steps on Broyden-updated Jacobians, per body: f(x, rows) (n, 21)
@@ -371,22 +386,17 @@ def _levenberg_broyden(f, x: np.ndarray, jac: np.ndarray, renew,
     jac (N, 21, 21) Jacobians, updated by Broyden's rank-one formula after every step; the
     step solves (J^T J + mu D) s = -J^T r, D = diag(J^T J), with mu shrunk after a step that
     reduced |r| and grown (the step refused) after one that did not, and multipliers at a
-    bound held there when the step would push them out. After two refusals in a row, or when
-    |r| fell by less than SLOW in STALL_STEPS steps, a body's Jacobian is renewed,
-    renew(x, rows, times renewed before) (N, 21, 21), at most RENEWALS times. Reachable targets
-    see Newton's steps (mu -> 0) and converge superlinearly; unreachable ones end in a
-    least-squares compromise, where keys that can still be met are met instead of being
-    dragged along. A body stops when every |r| * scale_mm <= tol (mm), when it stagnates
-    (|r| fell by under STALL in STALL_STEPS steps, and no renewal is left) or when mu
-    exceeds MU_MAX. Returns x, the residuals and the iterations run.
+    bound held there when the step would push them out. Reachable targets see Newton's steps
+    (mu -> 0) and converge superlinearly; unreachable ones end in a least-squares compromise,
+    where keys that can still be met are met instead of being dragged along. A body stops
+    when every |r| * scale_mm <= tol (mm), when it stagnates (|r| fell by under STALL in
+    STALL_STEPS steps) or when mu exceeds MU_MAX. Returns x, the residuals and the
+    iterations run.
     """
     n, k = x.shape
     lo, hi = np.log(_BOUNDS)
     r = f(x, np.arange(n))
     mu = np.full(n, MU_START)
-    refused = np.zeros(n, dtype=np.int64)
-    since = np.zeros(n, dtype=np.int64)      # steps since the Jacobian was renewed
-    renewed = np.zeros(n, dtype=np.int64)
     history = np.repeat(np.linalg.norm(r, axis=1)[:, None], STALL_STEPS, axis=1)
     active = np.nonzero((np.abs(r) * scale_mm).max(axis=1) > tol)[0]
     eye = np.eye(k)
@@ -421,24 +431,13 @@ def _levenberg_broyden(f, x: np.ndarray, jac: np.ndarray, renew,
         y = ra_new - ra - np.einsum("nij,nj->ni", ja, step)
         ja = ja + np.where(live, 1.0 / np.where(live, ss, 1.0), 0.0)[:, None, None] * (
             y[:, :, None] * step[:, None, :])
-        refused[active] = np.where(better, 0, refused[active] + 1)
         jac[active] = ja
         x[active] = np.where(better[:, None], xa, x[active])
         r[active] = np.where(better[:, None], ra_new, ra)
         mu[active] = np.where(better, np.maximum(mu[active] * MU_DOWN, MU_START),
                               mu[active] * MU_UP)
         best = np.linalg.norm(r[active], axis=1)
-        full = it >= STALL_STEPS
-        since[active] += 1
-        slow = full & (best > SLOW * history[active, 0]) & (since[active] >= STALL_STEPS)
-        fresh = ((refused[active] >= 2) | slow) & (renewed[active] < RENEWALS)
-        lost = active[fresh]
-        if lost.size:
-            jac[lost] = renew(x[lost], lost, renewed[lost])
-            renewed[lost] += 1
-            refused[lost] = 0
-            since[lost] = 0
-        stalled = full & (best > (1.0 - STALL) * history[active, 0]) & ~fresh
+        stalled = (best > (1.0 - STALL) * history[active, 0]) & (it >= STALL_STEPS)
         history[active] = np.concatenate([history[active, 1:], best[:, None]], axis=1)
         done = (np.abs(r[active]) * scale_mm[active]).max(axis=1) <= tol
         active = active[~done & ~stalled & (mu[active] < MU_MAX)]
@@ -468,10 +467,13 @@ def _solve(model: BodyModel, target: np.ndarray, tol: float, max_iter: int
     # the mean target, so r(start) for body i is the mean's log target minus its own) ...
     mean = goal.mean(axis=0, keepdims=True)
     x = np.clip(start + (goal - mean) @ np.linalg.pinv(j0).T, lo, hi)
-    # ... and its Jacobian from the curvature there.
-    curve = _Curvature(ev, start, j0, hulls) if n >= CURVATURE_BODIES else (
-        lambda xs: np.repeat(j0[None], xs.shape[0], axis=0))
-    jac = curve(x)
+    # ... and, for many bodies, by the curvature there, which also starts their Jacobians.
+    if n >= CURVATURE_BODIES:
+        curve = _Curvature(ev, start, j0, hulls)
+        x = curve.guess(goal, x)
+        jac = curve(x)
+    else:
+        jac = np.repeat(j0[None], n, axis=0)
 
     # Each body's girth hulls from its last evaluation (at first the mean body's): steps are
     # small, so they mostly still are its hulls, which saves the full hull computation.
@@ -484,16 +486,7 @@ def _solve(model: BodyModel, target: np.ndarray, tol: float, max_iter: int
             a[rows] = h[k]
         return np.log(m) - goal[rows]
 
-    def renew(xs: np.ndarray, rows: np.ndarray, times: np.ndarray) -> np.ndarray:
-        # First the curvature's Jacobian (free), then a measured one.
-        out = curve(xs)
-        again = times >= 1
-        if again.any():
-            out[again] = _jacobian(ev, xs[again], {c: a[rows[again]] for c, a in hulls.items()},
-                                   RENEW_STEP)
-        return out
-
-    x, r, iterations = _levenberg_broyden(f, x, jac, renew, target, tol, max_iter)
+    x, r, iterations = _levenberg_broyden(f, x, jac, target, tol, max_iter)
     params = np.ones((n, len(PARAMS)))
     params[:, _COLUMN] = np.clip(np.exp(x), _BOUNDS[0], _BOUNDS[1])
     return params, np.exp(r + goal), iterations
