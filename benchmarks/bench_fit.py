@@ -21,18 +21,19 @@ import time
 import numpy as np
 
 from crowd import gltf_io
+from crowd.anthropometry import ansur2_survey, survey_keys
 from crowd.body import build_model, deform
-from crowd.fit import ACCURACY_MM, ansur2_rows, ansur2_targets, fit, template_jacobian
+from crowd.fit import ACCURACY_MM, fit, template_jacobian
 from crowd.landmarks import KEYS
 from crowd.resources import default_template_path
 
 CHUNK = 100  # bodies deformed at once when measuring afresh
 
 
-def targets_for(model, rows: list[dict[str, str]]) -> dict[str, np.ndarray]:
-    """The 19 ANSUR II keys of `rows`, plus knee girth and scye length derived as the module
-    docstring says."""
-    t = ansur2_targets(rows)
+def targets_for(model, real: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The 19 ANSUR II keys `real` {key: (N,) mm}, plus knee girth and scye length derived as
+    the module docstring says."""
+    t = dict(real)
     base = dict(zip(KEYS, model.measurer.values, strict=True))
     t["knee_girth"] = base["knee_girth"] * 0.5 * (t["calf_girth"] / base["calf_girth"]
                                                   + t["thigh_girth"] / base["thigh_girth"])
@@ -47,9 +48,10 @@ def run(sex: str, bodies: int, seed: int) -> None:
     template_jacobian(model)
     model.basis(model.measurer.vertices)
     analysis = time.perf_counter() - t0
-    rows = ansur2_rows(sex)
-    pick = np.random.default_rng(seed).choice(len(rows), size=bodies, replace=False)
-    targets = targets_for(model, [rows[i] for i in pick])
+    real = survey_keys(ansur2_survey(sex), weight=False)
+    pick = np.random.default_rng(seed).choice(len(real["body_height"]), size=bodies,
+                                              replace=False)
+    targets = targets_for(model, {k: v[pick] for k, v in real.items()})
     t0 = time.perf_counter()
     f = fit(model, targets, best_effort=True)
     elapsed = time.perf_counter() - t0

@@ -39,6 +39,9 @@ from .errors import CrowdError
 SEXES = ("female", "male")
 SOURCES = ("ansur2", "table2")
 SURVEY_FILES = {"female": "ANSUR II FEMALE Public.csv", "male": "ANSUR II MALE Public.csv"}
+# The public CSVs beside the repository (../shared/data/ansur2, see SOURCE.txt there); only
+# tests and the scripts that derive the shipped statistics read them.
+ANSUR2_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "ansur2"
 STATS_PATH = Path(__file__).resolve().parent / "data" / "ansur2_stats.json"
 EXTRA_COLUMNS = ("weight_kg",)
 QUANTILES = 201  # points of each key's empirical distribution kept in the shipped model
@@ -105,6 +108,35 @@ def read_survey(path: str | Path) -> Survey:
                   {name: body[:, k] for k, name in enumerate(header[1:stop], start=1)})
 
 
+def ansur2_survey(sex: str, directory: str | Path | None = None) -> Survey:
+    """The ANSUR II public CSV of `sex` ('female' | 'male') from `directory` (default
+    ANSUR2_DIR); CrowdError naming the path when it is not there."""
+    if sex not in SURVEY_FILES:
+        raise PopulationError(f"ANSUR II sex must be one of {', '.join(SURVEY_FILES)}, got "
+                              f"{sex!r}")
+    path = Path(directory if directory is not None else ANSUR2_DIR) / SURVEY_FILES[sex]
+    if not path.is_file():
+        raise CrowdError(f"ANSUR II data not found: {path} (expected the public CSVs in "
+                         "../shared/data/ansur2 beside the repository)")
+    return read_survey(path)
+
+
+def ansur2_subject(sex: str, subject_id: str, directory: str | Path | None = None
+                   ) -> dict[str, float]:
+    """{key: mm} of one ANSUR II subject by its SubjectId: the keys with an ANSUR II variable
+    (`survey_keys`, without weight); CrowdError if there is no such subject."""
+    survey = ansur2_survey(sex, directory)
+    try:
+        sid = int(str(subject_id).strip())
+    except ValueError:
+        sid = None
+    rows = np.nonzero(survey.ids == sid)[0] if sid is not None else np.zeros(0, dtype=int)
+    if not rows.size:
+        raise CrowdError(f"ANSUR II {sex}: no subject with SubjectId {subject_id!r} "
+                         f"({survey.ids.size} subjects, ids like {int(survey.ids[0])})")
+    return {k: float(v[rows[0]]) for k, v in survey_keys(survey, weight=False).items()}
+
+
 def ansur_expression(key: str) -> str | None:
     """The ANSUR II variable (or 'a - b') behind a key, from crowd.landmarks."""
     from .landmarks import LANDMARKS
@@ -115,8 +147,9 @@ def ansur_expression(key: str) -> str | None:
     raise KeyError(f"unknown measurement key {key!r}")
 
 
-def survey_keys(survey: Survey) -> dict[str, np.ndarray]:
-    """Every key with an ANSUR II counterpart -> (n,) mm, plus weight_kg."""
+def survey_keys(survey: Survey, weight: bool = True) -> dict[str, np.ndarray]:
+    """Every key with an ANSUR II counterpart -> (n,) mm (a difference of two columns where
+    the landmark says so), plus weight_kg unless not `weight`."""
     from .landmarks import KEYS
 
     out = {}
@@ -129,7 +162,8 @@ def survey_keys(survey: Survey) -> dict[str, np.ndarray]:
         for t in terms[1:]:
             value -= survey.columns[t]
         out[key] = value
-    out["weight_kg"] = survey.columns["weightkg"] / 10.0
+    if weight:
+        out["weight_kg"] = survey.columns["weightkg"] / 10.0
     return out
 
 

@@ -28,9 +28,10 @@ import numpy as np
 
 from . import gltf_io
 from .animation import sample_clip
+from .anthropometry import ansur2_subject
 from .body import PARAMS, BodyModel, build_model, deform
 from .errors import CrowdError
-from .fit import ACCURACY_MM, KEY_ID, Fit, FitError, ansur2_subject, fit
+from .fit import ACCURACY_MM, KEY_ID, Fit, FitError, fit
 from .io_util import atomic_write_text
 from .landmarks import KEYS
 from .skinning import global_matrices, joint_palette, linear_blend_skin, local_matrices

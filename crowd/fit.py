@@ -51,16 +51,14 @@ their residual on the trunk's keys (hip, waist, both curves).
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from .body import KEY_PARAM, PARAM_ID, PARAMS, BodyModel, build_model, coefficients
 from .errors import CrowdError
-from .landmarks import KEYS, LANDMARKS
+from .landmarks import KEYS
 from .template import Template
 
 MULTIPLIER_RANGE = (0.1, 10.0)  # §3.5.2: "the multiplier value varies between [0.1, 10]"
@@ -105,9 +103,6 @@ _RANGES = {"pelvis_length": PELVIS_RANGE, "belly_depth": BELLY_RANGE}
 _BOUNDS = np.array([_RANGES.get(KEY_PARAM[k], LENGTH_RANGE if KEY_PARAM[k].endswith("_length")
                                 else MULTIPLIER_RANGE) for k in KEYS]).T
 
-# ANSUR II public data, beside the repository (see ../shared/data/ansur2/SOURCE.txt).
-ANSUR2_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "ansur2"
-ANSUR2_FILES = {"female": "ANSUR II FEMALE Public.csv", "male": "ANSUR II MALE Public.csv"}
 
 
 class FitError(CrowdError, ValueError):
@@ -548,49 +543,3 @@ def fit(template_or_model: Template | BodyModel, targets: Mapping[str, object],
                        + "\n  ".join(parts) + notes, keys)
     return Fit(params=params, target=target, achieved=achieved, requested=requested,
                converged=converged, iterations=it)
-
-
-# --- ANSUR II subjects ----------------------------------------------------------------------
-
-def ansur2_rows(sex: str, directory: Path | None = None) -> list[dict[str, str]]:
-    """The ANSUR II public CSV rows of `sex` ('female' | 'male') as dicts (column -> text).
-
-    CrowdError naming the path when the data are not there (they live in ../shared beside
-    the repository, see SOURCE.txt there).
-    """
-    if sex not in ANSUR2_FILES:
-        raise CrowdError(f"ANSUR II sex must be one of {', '.join(ANSUR2_FILES)}, got {sex!r}")
-    path = (directory or ANSUR2_DIR) / ANSUR2_FILES[sex]
-    if not path.is_file():
-        raise CrowdError(f"ANSUR II data not found: {path} (expected the public CSVs in "
-                         "../shared/data/ansur2 beside the repository)")
-    with open(path, encoding="utf-8", errors="replace", newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def ansur2_targets(rows: list[dict[str, str]]) -> dict[str, np.ndarray]:
-    """{key: (N,) mm} for the keys with an ANSUR II variable (`Landmark.ansur2`; a difference
-    of two columns where it says so), from `ansur2_rows` rows."""
-    out = {}
-    for lm in LANDMARKS:
-        cols = lm.ansur2_variables()
-        if not cols:
-            continue
-        try:
-            vals = [np.array([float(r[c]) for r in rows]) for c in cols]
-        except KeyError as exc:
-            raise CrowdError(f"ANSUR II rows lack column {exc.args[0]!r} ({lm.key})") from None
-        out[lm.key] = vals[0] - vals[1] if len(vals) == 2 else vals[0]
-    return out
-
-
-def ansur2_subject(sex: str, subject_id: str, directory: Path | None = None
-                   ) -> dict[str, float]:
-    """{key: mm} of one ANSUR II subject (by its SubjectId); CrowdError if unknown."""
-    rows = ansur2_rows(sex, directory)
-    pick = [r for r in rows if r.get("SubjectId", r.get("subjectid", "")).strip()
-            == str(subject_id).strip()]
-    if not pick:
-        raise CrowdError(f"ANSUR II {sex}: no subject with SubjectId {subject_id!r} "
-                         f"({len(rows)} subjects, ids like {rows[0].get('SubjectId')!r})")
-    return {k: float(v[0]) for k, v in ansur2_targets(pick[:1]).items()}

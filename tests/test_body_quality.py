@@ -17,8 +17,9 @@ from scipy import sparse
 
 from conftest import SHARED
 from crowd import gltf_io
+from crowd.anthropometry import ansur2_survey, survey_keys
 from crowd.body import build_model, deform
-from crowd.fit import ansur2_rows, ansur2_targets, fit
+from crowd.fit import fit
 from crowd.resources import default_template_path
 
 BODIES = 500              # per sex
@@ -33,7 +34,7 @@ pytestmark = pytest.mark.skipif(not (SHARED / "data" / "ansur2").is_dir(),
 
 def sample_targets(sex: str, n: int, seed: int) -> dict[str, np.ndarray]:
     """n correlated ANSUR II women or men within +-3 SD on every key."""
-    real = ansur2_targets(ansur2_rows(sex))
+    real = survey_keys(ansur2_survey(sex), weight=False)
     keys = list(real)
     x = np.stack([real[k] for k in keys], axis=1)
     mean, cov, sd = x.mean(axis=0), np.cov(x.T), x.std(axis=0)

@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import SHARED
-from crowd import fit as fit_module
-from crowd import gltf_io
+from crowd import anthropometry, gltf_io
 from crowd.body import PARAM_ID, PARAMS, build_model
 from crowd.cli import main
 from crowd.export import avatar, stance_slide
@@ -152,18 +151,18 @@ def test_bad_targets_fail_clearly_and_write_nothing(template, tmp_path, capsys):
 @pytest.mark.skipif(not (SHARED / "data" / "ansur2").is_dir(),
                     reason="../shared/data/ansur2 not present (ANSUR II CSVs)")
 def test_an_ansur_subject_as_targets(template, tmp_path, capsys, monkeypatch):
-    rows = fit_module.ansur2_rows("female")
-    sid = rows[0]["SubjectId"]
+    survey = anthropometry.ansur2_survey("female")
+    sid = str(survey.ids[0])
     out, report = tmp_path / "a.glb", tmp_path / "r.json"
     rc = main(["fit", str(template), "--targets", f"ansur2:female:{sid}", "--out", str(out),
                "--report", str(report), "--best-effort"])
     assert rc == 0
     doc = json.loads(report.read_text())
-    assert doc["measurements"]["body_height"]["target"] == float(rows[0]["stature"])
+    assert doc["measurements"]["body_height"]["target"] == survey.columns["stature"][0]
     assert main(["fit", str(template), "--targets", "ansur2:female:nobody", "--out",
                  str(out)]) == 2
     assert "no subject with SubjectId 'nobody'" in capsys.readouterr().err
-    monkeypatch.setattr(fit_module, "ANSUR2_DIR", tmp_path / "missing")
+    monkeypatch.setattr(anthropometry, "ANSUR2_DIR", tmp_path / "missing")
     assert main(["fit", str(template), "--targets", f"ansur2:female:{sid}", "--out",
                  str(out)]) == 2
     assert "ANSUR II data not found" in capsys.readouterr().err

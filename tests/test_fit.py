@@ -7,6 +7,7 @@ import pytest
 
 from conftest import SHARED
 from crowd import gltf_io
+from crowd.anthropometry import ansur2_subject, ansur2_survey, survey_keys
 from crowd.body import KEY_PARAM, PARAM_ID, build_model, deform
 from crowd.fit import (
     _BOUNDS,
@@ -14,9 +15,6 @@ from crowd.fit import (
     FitError,
     _measure,
     _Proxies,
-    ansur2_rows,
-    ansur2_subject,
-    ansur2_targets,
     fit,
     template_jacobian,
 )
@@ -51,9 +49,9 @@ def test_ansur_subjects_measure_their_targets_on_the_deformed_mesh(models, sex):
     fit() reports reached have every measurement within 1 mm when the whole deformed mesh is
     measured afresh; the share reached is the documented one."""
     model = models[sex]
-    rows = ansur2_rows(sex)
-    pick = np.random.default_rng(5).choice(len(rows), SUBJECTS, replace=False)
-    targets = ansur2_targets([rows[i] for i in pick])
+    real = survey_keys(ansur2_survey(sex), weight=False)
+    pick = np.random.default_rng(5).choice(len(real["body_height"]), SUBJECTS, replace=False)
+    targets = {k: v[pick] for k, v in real.items()}
     f = fit(model, targets, best_effort=True)
     assert f.converged.mean() >= REACH[sex]
     ok = np.nonzero(f.converged)[0]
@@ -67,12 +65,13 @@ def test_ansur_subjects_measure_their_targets_on_the_deformed_mesh(models, sex):
 
 @needs_ansur
 def test_an_ansur_subject_by_id():
-    rows = ansur2_rows("female")
-    sid = rows[3]["SubjectId"]
+    survey = ansur2_survey("female")
+    sid, col = str(survey.ids[3]), survey.columns
     t = ansur2_subject("female", sid)
-    assert t["body_height"] == float(rows[3]["stature"])
-    assert t["front_lower_torso"] == (float(rows[3]["crotchlengthomphalion"])
-                                      - float(rows[3]["crotchlengthposterioromphalion"]))
+    assert t["body_height"] == col["stature"][3]
+    assert t["front_lower_torso"] == (col["crotchlengthomphalion"][3]
+                                      - col["crotchlengthposterioromphalion"][3])
+    assert "weight_kg" not in t
     assert "knee_girth" not in t and "scye_length" not in t      # no ANSUR II variable
     with pytest.raises(Exception, match="no subject with SubjectId"):
         ansur2_subject("female", "no-such-id")

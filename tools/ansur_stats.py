@@ -15,17 +15,14 @@ import json
 from pathlib import Path
 
 from crowd.anthropometry import (
+    ANSUR2_DIR,
     SEXES,
     STATS_PATH,
-    SURVEY_FILES,
+    ansur2_survey,
     fit_copula,
-    read_survey,
     survey_keys,
 )
 from crowd.io_util import atomic_write_text
-
-REPO = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = REPO.parent / "shared" / "data" / "ansur2"
 
 
 def compute(data_dir: Path) -> dict:
@@ -38,7 +35,7 @@ def compute(data_dir: Path) -> dict:
         "units": "mm; weight_kg in kg",
     }
     for sex in SEXES:
-        doc[sex] = fit_copula(survey_keys(read_survey(data_dir / SURVEY_FILES[sex])))
+        doc[sex] = fit_copula(survey_keys(ansur2_survey(sex, data_dir)))
     return doc
 
 
@@ -48,7 +45,7 @@ def render(doc: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    ap.add_argument("--data", type=Path, default=ANSUR2_DIR)
     ap.add_argument("--out", type=Path, default=STATS_PATH)
     args = ap.parse_args()
     out = atomic_write_text(args.out, render(compute(args.data)))
