@@ -158,6 +158,45 @@ def _hull_from_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
     return np.where(hint, np.sqrt(vx * vx + vy * vy), 0.0).sum(axis=1), ok, inside, hint
 
 
+def _hull_from_shared_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """`_hull_from_hint` for one hint (K,) bool shared by every row, on the hinted columns
+    alone (a template's hull tried on its deformed copies): the same tests, without finding
+    each row's neighbours. A hinted point that is a copy of its hinted predecessor in some row
+    (within HULL_TURN_ULPS, as in `_hull_from_hint`) leaves the hint for every row and has
+    to be inside like the other points. Returns (perimeter (B,), ok (B,) bool)."""
+    eps = _turn_eps(x, y)[:, None]
+    cx, cy = x.mean(axis=1, keepdims=True), y.mean(axis=1, keepdims=True)
+    while True:
+        hv = np.nonzero(hint)[0]
+        ax, ay = x[:, hv] - cx, y[:, hv] - cy                     # (B, H) vertices about c
+        bx, by = np.roll(ax, -1, axis=1), np.roll(ay, -1, axis=1)  # each edge's far end
+        ex, ey = bx - ax, by - ay
+        length2 = ex * ex + ey * ey
+        copy = (length2 <= HULL_TURN_ULPS * np.finfo(x.dtype).eps * eps).any(axis=0)
+        if not copy.any() or hv.size - np.count_nonzero(copy) < 3:
+            break
+        hint = hint.copy()
+        hint[np.roll(hv, -1)[copy]] = False
+    rest = np.nonzero(~hint)[0]
+    fx, fy = np.roll(ex, -1, axis=1), np.roll(ey, -1, axis=1)     # the edge after
+    turn = ex * fy - ey * fx
+    ok = ((turn > eps) | ((turn >= -eps) & (ex * fx + ey * fy >= 0))).all(axis=1)
+    ok &= (ex * ay - ey * ax <= eps).all(axis=1)                  # c left of every edge
+    ok &= np.count_nonzero((ay < 0) & (by >= 0), axis=1) == 1     # once round c
+    ok &= (length2 > HULL_TURN_ULPS * np.finfo(x.dtype).eps * eps).all(axis=1)
+    if rest.size:
+        # The edge each other point sits after (points before the first vertex: the last).
+        edge = (np.searchsorted(hv, rest) - 1) % hv.size
+        px, py = x[:, rest] - cx, y[:, rest] - cy                 # (B, K - H)
+        ax, ay, bx, by = (v[:, edge] for v in (ax, ay, bx, by))
+        inside = ax * py - ay * px >= -eps                        # left of c -> a
+        inside &= px * by - py * bx >= -eps                       # left of b -> c
+        inside &= (bx - ax) * (py - ay) - (by - ay) * (px - ax) >= -eps  # left of a -> b
+        ok &= inside.all(axis=1)
+    return np.sqrt(length2).sum(axis=1), ok
+
+
 def hull_perimeter_xy(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None = None
                       ) -> tuple[np.ndarray, np.ndarray]:
     """`convex_hull_perimeter` on coordinate planes: x, y (B, K) float, hint None, (K,) or
@@ -167,6 +206,16 @@ def hull_perimeter_xy(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None = No
     on_hull = np.zeros((b, k), dtype=bool)
     todo = np.ones(b, dtype=bool)
     start = np.ones((b, k), dtype=bool)          # points that may be hull vertices
+    if hint is not None and np.ndim(hint) == 1 and np.count_nonzero(hint) >= 3:
+        per, ok = _hull_from_shared_hint(x, y, np.asarray(hint, dtype=bool))
+        perimeter[ok], on_hull[ok], todo = per[ok], hint, ~ok
+        if not todo.any():
+            return perimeter, on_hull
+        x, y = x[todo], y[todo]
+        rows = np.nonzero(todo)[0]
+        per, flags = hull_perimeter_xy(x, y, np.broadcast_to(hint, x.shape))
+        perimeter[rows], on_hull[rows] = per, flags
+        return perimeter, on_hull
     if hint is not None:
         hint = np.broadcast_to(np.asarray(hint, dtype=bool), (b, k))
         hinted = np.count_nonzero(hint, axis=1) >= 3

@@ -147,6 +147,24 @@ def test_hull_hint_shortcut_is_exact_on_deformed_copies():
     np.testing.assert_allclose(per, [_scipy_perimeter(q) for q in copies], rtol=1e-12)
 
 
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_shared_hint_with_copies(dtype):
+    """A hint shared by every row with two copies of a point side by side (a welded seam cuts
+    the slice twice at one place): a copy of a hull vertex changes nothing, and a dent hinted
+    with its copy, whose zero edge would hide the dent's right turn, is not taken for the
+    hull."""
+    a = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    ring = np.stack([np.cos(a), 0.6 * np.sin(a)], -1)
+    seam = np.insert(ring, 5, ring[5] + 1e-9, axis=0)            # copy of a hull vertex
+    dent = np.insert(ring, 20, [[-0.5, 0.0], [-0.5, 1e-9]], axis=0)  # a dent and its copy
+    for pts in (seam, dent):
+        rng = np.random.default_rng(1)
+        copies = (pts[None] * rng.uniform(0.9, 1.1, (8, 1, 2))).astype(dtype)
+        per, _ = convex_hull_perimeter(copies, hint=np.ones(len(pts), bool))
+        ref = [_scipy_perimeter(q.astype(np.float64)) for q in copies]
+        np.testing.assert_allclose(per, ref, rtol=1e-12 if dtype == np.float64 else 2e-6)
+
+
 def test_hull_hint_shortcut_refuses_a_pentagram():
     """A pentagon's corners hinted in pentagram order turn left everywhere with the centre on
     the left of every edge, but wind twice round it: not the hull."""
