@@ -104,7 +104,6 @@ _BOUNDS = np.array([_RANGES.get(KEY_PARAM[k], LENGTH_RANGE if KEY_PARAM[k].endsw
                                 else MULTIPLIER_RANGE) for k in KEYS]).T
 
 
-
 class FitError(CrowdError, ValueError):
     """Targets that cannot be fitted: `keys` names the measurements concerned."""
 
@@ -367,7 +366,12 @@ class _Curvature:
         for _ in range(CURVATURE_NEWTON):
             d = q - self.start
             r = self.f0 + d @ self.j0.T + 0.5 * np.einsum("kij,ni,nj->nk", self.hess, d, d)
-            q = np.clip(q - np.linalg.solve(self(q), (r - goal)[..., None])[..., 0], lo, hi)
+            jac, rhs = self(q), (r - goal)[..., None]
+            try:
+                step = np.linalg.solve(jac, rhs)
+            except np.linalg.LinAlgError:  # keys a template cannot set independently
+                step = np.linalg.pinv(jac) @ rhs
+            q = np.clip(q - step[..., 0], lo, hi)
         near = np.abs(q - x).max(axis=1, keepdims=True) < CURVATURE_TRUST
         return np.where(near, q, x)
 

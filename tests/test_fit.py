@@ -12,7 +12,10 @@ from crowd.body import KEY_PARAM, PARAM_ID, build_model, deform
 from crowd.fit import (
     _BOUNDS,
     ACCURACY_MM,
+    CURVATURE_BODIES,
+    TOL_MM,
     FitError,
+    _Curvature,
     _measure,
     _Proxies,
     fit,
@@ -107,6 +110,38 @@ def test_many_bodies_fit_as_each_would_alone(models):
         alone = fit(model, {"waist_girth": waist[i], "body_height": height[i]})
         assert np.abs(alone.achieved[0] - together.achieved[i]).max() <= ACCURACY_MM
         assert np.abs(alone.params[0] - together.params[i]).max() < 1e-2
+
+
+def test_the_curvature_start_changes_nothing_but_time(models):
+    """From CURVATURE_BODIES bodies on, first guesses and Jacobians come from the mean body's
+    curvature: the bodies found are those found without it (fitted in smaller batches)."""
+    model = models["male"]
+    rng = np.random.default_rng(2)
+    n = CURVATURE_BODIES + 20
+    keys = ["waist_girth", "hip_girth", "chest_girth", "thigh_girth", "upper_arm_girth"]
+    base = model.measurer.values[[KEYS.index(k) for k in keys]]
+    targets = {k: b * rng.uniform(0.9, 1.1, n) for k, b in zip(keys, base, strict=True)}
+    together = fit(model, targets)
+    half = n // 2
+    apart = [fit(model, {k: v[sl] for k, v in targets.items()})
+             for sl in (slice(0, half), slice(half, n))]
+    assert together.converged.all()
+    achieved = np.concatenate([a.achieved for a in apart])
+    assert np.abs(achieved - together.achieved).max() <= 2 * TOL_MM
+
+
+def test_the_quadratic_guess_survives_a_singular_jacobian(models):
+    """A template whose keys cannot all be set independently has a singular Jacobian: the
+    quadratic model's Newton falls back to the least-squares step instead of failing."""
+    curve = _Curvature.__new__(_Curvature)
+    k = len(KEYS)
+    curve.start, curve.f0 = np.zeros((1, k)), np.zeros(k)
+    curve.j0 = np.eye(k)
+    curve.j0[1] = curve.j0[0]                       # two keys moved by one multiplier alone
+    curve.hess = np.zeros((k, k, k))
+    goal = np.full((3, k), 0.01)
+    x = curve.guess(goal, np.zeros((3, k)))
+    assert np.isfinite(x).all() and np.allclose(x[:, 2:], 0.01)
 
 
 def test_bad_targets_are_named(models):
