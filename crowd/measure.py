@@ -213,6 +213,8 @@ def hull_perimeter_xy(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None = No
             return perimeter, on_hull
         x, y = x[todo], y[todo]
         rows = np.nonzero(todo)[0]
+        # The few rows it fails take the per-row path, whose check of the same hint also
+        # proves most points inside, so the peel starts from fewer.
         per, flags = hull_perimeter_xy(x, y, np.broadcast_to(hint, x.shape))
         perimeter[rows], on_hull[rows] = per, flags
         return perimeter, on_hull
