@@ -26,9 +26,11 @@ that definition is used, and `LANDMARKS` says so per landmark:
   protrusion), the waist at the omphalion; a mesh shows no navel reliably, so its level is
   estimated from the skeleton (`WAIST_FRACTION`);
 - heights (stature, crotch, waist) are vertical in the bind pose, from the soles; the arm
-  lengths are joint-to-joint distances along the bone, Table 1's joints without its vertical
-  arm. They are posture-independent, but ANSUR's acromion lies 3-5 cm above the shoulder
-  joint's centre, so `upper_arm_length` runs that much short of acromion-radiale length;
+  lengths are Table 1's joints without its vertical arm: the forearm from elbow joint to wrist
+  joint along the bone, the upper arm from the acromion, as ANSUR tapes it with the arm
+  hanging: the acromion's height above the shoulder joint plus the joint-to-joint length. The
+  acromion is the top of the shoulder seam, where the torso meets the arm's region, so it
+  stays at the same skin whatever the arms' posture (its skin rises and falls with them);
 - the crotch and back curves lie in the mid-sagittal plane and end where the waist (and, for
   the back, the neck joint's) level cuts them. They follow the midline's skin: where a tape
   would bridge the gluteal cleft (2-3 cm deep on the bodies here) the curve dips into it, so
@@ -57,6 +59,7 @@ from .measure import (
     Landmark,
     Level,
     Measurer,
+    Sum,
     hull_perimeter_xy,
     plane_coordinates,
 )
@@ -140,9 +143,9 @@ LANDMARKS: tuple[Landmark, ...] = (
              "surface length along the back's midline from the waist level up to the neck "
              "joint's level (ANSUR: cervicale to waist; Table 1: neck to spine joint)"),
     Landmark("upper_arm_length", 18, "L", "acromionradialelength", "92",
-             "shoulder joint to elbow joint along the bone (Table 1 without its vertical arm); "
-             "ANSUR's acromion is 3-5 cm above the shoulder joint, so this reads that much "
-             "short"),
+             "acromion (the top of the shoulder seam) to the elbow joint with the arm hanging: "
+             "the acromion's height above the shoulder joint plus the joint-to-joint length "
+             "(ANSUR: acromion to radiale; Table 1: shoulder to elbow joint)"),
     Landmark("forearm_length", 19, "L", "radialestylionlength", "88",
              "elbow joint to wrist joint along the bone"),
     Landmark("scye_length", 20, "L", None, "90",
@@ -467,6 +470,30 @@ class _Analysis:
         self.proxies.anchor(idx, _affine_weights(self.p[idx], j))
 
 
+def _acromion(an: _Analysis) -> int:
+    """The right acromion: the top of the shoulder seam, the welded torso vertex next to the
+    right arm's region that lies furthest above the shoulder joint along the clavicle's up
+    (its LCS axis across the bone, towards the body's up; the body's up without a clavicle).
+    Where the shoulder line meets the armhole is what a tailor takes for the acromion, and
+    the segmentation puts that seam at the same vertices whatever the arms' posture (§3.2.4),
+    while the clavicle's frame rises with the shoulder when the arms do."""
+    rig = an.rig
+    if "clavicle_r" in rig.roles:
+        y = rig.lcs[rig.joint("clavicle_r")][1, :3]
+        y = y if y @ an.up >= 0 else -y
+    else:
+        y = an.up
+    arm, torso = REGION_ID["arm_r"], REGION_ID["torso"]
+    tri_reg = an.regions[an.tri]
+    mixed = (tri_reg == arm).any(axis=1) & (tri_reg == torso).any(axis=1)
+    seam = np.unique(an.tri[mixed][tri_reg[mixed] == torso])
+    rise = (an.p[seam] - an.joint("upper_arm_r")) @ y
+    if not seam.size or rise.max() <= 0:
+        raise LandmarkError(an.name, "upper_arm_length", "no torso vertex next to the right "
+                            "arm lies above the shoulder joint (no acromion)")
+    return int(seam[np.argmax(rise)])
+
+
 def _crossings(chain: Chain, pts: np.ndarray, heights: np.ndarray, level: float
                ) -> list[tuple[int, float]]:
     """Where a chain crosses height `level`: (segment k, fraction s from point k to point
@@ -535,13 +562,15 @@ def _measurer(an: _Analysis, template: Template, programs: list) -> Measurer:
         ids = np.asarray(ids, dtype=np.int64)
         return np.where(ids < 0, e - ids - 1, ids)
 
-    fixed = []
-    for prog in programs:
+    def fixed(prog):
+        if isinstance(prog, Sum):
+            return Sum(tuple(fixed(p) for p in prog.parts))
         if isinstance(prog, Height):
-            prog = Height(*(replace(lv, points=fix(lv.points)) for lv in (prog.top, prog.bottom)))
-        elif hasattr(prog, "points"):
-            prog = replace(prog, points=fix(prog.points))
-        fixed.append(prog)
+            return Height(*(replace(lv, points=fix(lv.points)) for lv in (prog.top, prog.bottom)))
+        if hasattr(prog, "points"):
+            return replace(prog, points=fix(prog.points))
+        return prog
+
     cut_ab = np.array([c[:2] for c in px.cuts], dtype=np.int64).reshape(-1, 2)
     cut_s = np.array([c[2] for c in px.cuts], dtype=np.float64)
     width = max(a[0].size for a in px.anchors)
@@ -552,7 +581,7 @@ def _measurer(an: _Analysis, template: Template, programs: list) -> Measurer:
         a_idx[k, :idx.size] = idx
     vertices, inv = np.unique(np.concatenate([ij.ravel(), a_idx.ravel()]), return_inverse=True)
     m = Measurer(template=an.name, num_vertices=int(an.p.shape[0]), landmarks=LANDMARKS,
-                 programs=tuple(fixed), vertices=vertices,
+                 programs=tuple(fixed(p) for p in programs), vertices=vertices,
                  edge_ij=inv[:ij.size].reshape(-1, 2), edge_r=np.concatenate(px.r),
                  cut_ab=cut_ab, cut_s=cut_s, anchor_index=inv[ij.size:].reshape(a_idx.shape),
                  anchor_weight=a_w, anchor_names=ANCHORS)
@@ -701,7 +730,10 @@ def analyse(template: Template, rig: Rig | None = None,
     prog["inside_leg"] = Height(Level("min", crotch_curve), floor)
     prog["waist_knee_length"] = Height(waist_level, Level("anchor", anchor=anchor["calf_r"]))
     prog["waist_height"] = Height(waist_level, floor)
-    prog["upper_arm_length"] = Distance(anchor["upper_arm_r"], anchor["forearm_r"])
+    prog["upper_arm_length"] = Sum((
+        Height(Level("max", an.proxies.vertices(np.array([_acromion(an)]))),
+               Level("anchor", anchor=anchor["upper_arm_r"])),
+        Distance(anchor["upper_arm_r"], anchor["forearm_r"])))
     prog["forearm_length"] = Distance(anchor["forearm_r"], anchor["hand_r"])
     prog["scye_length"] = Height(Level("anchor", anchor=anchor["neck"]),
                                  Level("anchor", anchor=anchor["spine_top"]))

@@ -422,7 +422,15 @@ class Breadth:
     points: np.ndarray
 
 
-Program = Girth | Curve | Height | Distance | Breadth
+@dataclass(frozen=True)
+class Sum:
+    """The sum of programs' lengths: a length from the skin above a joint to another joint
+    (`parts`: Height, Distance, ...)."""
+
+    parts: tuple
+
+
+Program = Girth | Curve | Height | Distance | Breadth | Sum
 
 
 @dataclass
@@ -606,6 +614,8 @@ class Measurer:
         if isinstance(prog, Distance):
             d = anc[:, :, prog.a] - anc[:, :, prog.b]
             return np.sqrt((d * d).sum(axis=0))
+        if isinstance(prog, Sum):
+            return sum(self._run(p, pts, anc, height, up, left, girth, None) for p in prog.parts)
         if isinstance(prog, Breadth):
             s = np.einsum("dnk,dn->nk", self._cols(pts, prog.points), left)
             return s.max(axis=1) - s.min(axis=1)

@@ -26,6 +26,8 @@ from crowd.measure import (
     loop_girth,
     plane_coordinates,
 )
+from crowd.rig import find_rig
+from crowd.segmentation import REGION_ID, segment
 from crowd.template import Template
 from crowd.transforms import quat_from_axis_angle, quat_to_matrix
 from helpers import cylinder_chain
@@ -453,8 +455,8 @@ def test_a_and_t_pose_bindings_measure_alike(sex):
     the surface itself the two bodies would differ, whatever measures them. The mannequin's
     torso below the shoulders follows the spine alone, so measuring the T-pose vertices with
     the A-pose template's own proxies gives the A-pose values too (within 1 %), except the
-    upper arm's length, whose shoulder anchor is a ring of skin round the joint, and the skin
-    there does move when the arm rises.
+    upper arm's length, whose shoulder anchor is a ring of skin round the joint and whose
+    acromion is skin on the shoulder, and the skin there does move when the arm rises.
     """
     ta, a = _analysed(SCENES / f"mannequin_{sex}.glb")
     tt, t = _analysed(SCENES / f"mannequin_{sex}_tpose.glb")
@@ -489,10 +491,6 @@ MAKEHUMAN_OUTSIDE = {
     # The default female's wrist is slighter than any of the 1,986 ANSUR II women's (122 mm
     # against a minimum of 124 mm); it is the body's, the girth at the wrist joint is a minimum.
     ("female", "wrist_girth"): 0.03,
-    # Joint to joint: the MakeHuman rigs' upper arm bones are 232 / 252 mm, while ANSUR II
-    # tapes from the acromion, 3-5 cm above the shoulder joint (see LANDMARKS).
-    ("female", "upper_arm_length"): 0.10,
-    ("male", "upper_arm_length"): 0.10,
 }
 
 
@@ -505,6 +503,26 @@ def test_makehuman_bodies_are_plausible_adults(sex):
         v = m.values[KEYS.index(key)]
         assert lo * (1 - slack) <= v <= hi * (1 + slack), (key, v, lo, hi)
     assert np.isfinite(m.values).all() and (m.values > 0).all()
+
+
+@pytest.mark.parametrize("path", [SCENES / "mannequin_female.glb", SCENES / "mannequin_male.glb",
+                                  MAKEHUMAN / "makehuman_female.glb",
+                                  MAKEHUMAN / "makehuman_male.glb", KHRONOS / "CesiumMan.glb"])
+def test_upper_arm_is_taped_from_the_acromion(path):
+    """ANSUR's upper arm length starts at the acromion, on top of the shoulder: the joint-to-
+    joint length plus the height of the shoulder seam's top above the shoulder joint, which is
+    skin on the shoulder (the torso's region, beside the arm's), a few cm above the joint."""
+    t, m = _analysed(path)
+    rig = find_rig(t)
+    shoulder, elbow = (rig.positions[rig.joint(r)] for r in ("upper_arm_r", "forearm_r"))
+    bone = 1000 * np.linalg.norm(elbow - shoulder)
+    above = m.values[KEYS.index("upper_arm_length")] - bone
+    assert 35 < above < 80, (bone, above)
+    height = m.programs[KEYS.index("upper_arm_length")].parts[0]    # acromion over shoulder
+    v = m.vertices[m.edge_ij[height.top.points[0], 0]]
+    off = t.positions[v] - shoulder
+    assert np.linalg.norm(off - (off @ rig.up) * rig.up) < 0.05      # over the joint
+    assert segment(t, rig).regions[v] == REGION_ID["torso"]
 
 
 @pytest.mark.parametrize("name", ["CesiumMan.glb", "RiggedFigure.glb"])
