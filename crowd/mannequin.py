@@ -45,13 +45,14 @@ from .transforms import (
 
 SEXES = ("female", "male")
 POSES = ("a", "t")
-VERSION = 1
+VERSION = 2
 MEANS_PATH = Path(__file__).resolve().parent / "data" / "ansur2_means.json"
 
 GRID_STEP = 0.0095          # metres; surface-nets cell, sets the vertex count (~1.5 area / h^2)
 A_POSE_DEG = 45.0           # arms below horizontal in the bind pose
 THIGH_BELOW_CROTCH = 0.03   # metres; the gluteal furrow, where ANSUR tapes the thigh
 CALIBRATION_ROUNDS = 6
+ACROMION_ABOVE_SHOULDER = 0.035  # metres; the humeral head's centre below the acromion's skin
 
 JOINTS = (
     ("pelvis", -1), ("spine_1", 0), ("spine_2", 1), ("spine_3", 2), ("neck", 3), ("head", 4),
@@ -133,10 +134,13 @@ def _skeleton(m: dict[str, float]) -> Skeleton:
     p[J["head"]] = (0.0, s - m["tragiontopofhead"] - 0.02, 0.0)
     head_top = np.array([0.0, s, 0.0])
     p[J["clavicle_l"]] = (0.02, m["suprasternaleheight"] - 0.01, 0.02)
-    shoulder = np.array([0.5 * m["biacromialbreadth"] - 0.03, m["acromialheight"] - 0.035, 0.0])
+    shoulder = np.array([0.5 * m["biacromialbreadth"] - 0.03,
+                         m["acromialheight"] - ACROMION_ABOVE_SHOULDER, 0.0])
     d = arm_direction(A_POSE_DEG)
     p[J["upper_arm_l"]] = shoulder
-    p[J["forearm_l"]] = shoulder + d * (m["acromionradialelength"] - 0.005)
+    # With the arm hanging the elbow (at radiale) lies acromion-radiale length below the
+    # acromion, which is above the shoulder joint.
+    p[J["forearm_l"]] = shoulder + d * (m["acromionradialelength"] - ACROMION_ABOVE_SHOULDER)
     p[J["hand_l"]] = p[J["forearm_l"]] + d * m["radialestylionlength"]
     hand_tip = p[J["hand_l"]] + d * m["handlength"]
     for name in ("clavicle", "upper_arm", "forearm", "hand", "thigh", "calf", "foot", "toe"):
