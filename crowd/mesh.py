@@ -42,8 +42,14 @@ def weld_map(positions: np.ndarray, tol: float = WELD_TOL) -> np.ndarray:
     grid = (p - lo) / cell
     groups = []
     for offset in itertools.product((0.0, 0.5), repeat=3):
-        keys = np.floor(grid + np.asarray(offset)).astype(np.int64)
-        groups.append(np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1))
+        keys = np.floor(grid + np.asarray(offset)).astype(np.int64)     # >= 0
+        span = keys.max(axis=0) + 1
+        if float(np.prod(span.astype(np.float64))) < 2.0 ** 62:
+            # One integer per cell: a 1-D unique sorts numbers, not (V, 3) rows of bytes.
+            cells = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+            groups.append(np.unique(cells, return_inverse=True)[1].reshape(-1))
+        else:
+            groups.append(np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1))
     rep = np.arange(v, dtype=np.int64)
     while True:
         before = rep

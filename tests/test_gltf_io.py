@@ -693,6 +693,20 @@ def test_weld_map_joins_a_pair_that_straddles_a_cell_boundary():
     assert weld_map(np.vstack([[0, 0, 0], [1, 1, 1], far]), 1e-6).tolist() == [0, 1, 2, 3]
 
 
+def test_weld_map_at_a_tolerance_finer_than_an_integer_per_cell():
+    """Below tol ~ 1e-7 the cells of a grid outnumber int64 and weld_map sorts (V, 3) keys
+    instead: the same groups."""
+    positions, _ = _split_cube(0.37)
+    coarse = weld_map(positions)
+    assert np.array_equal(weld_map(positions, 1e-9), coarse)
+    copies = np.nonzero(coarse == coarse[1])[0]
+    assert copies.size > 1
+    moved = positions.copy()
+    moved[1] += 1e-7                      # apart at tol 1e-9, together at the default tol
+    assert (weld_map(moved, 1e-9)[copies[copies != 1]] != 1).all()
+    assert np.array_equal(weld_map(moved), coarse)
+
+
 def test_vertex_normals_are_welded_and_area_weighted():
     positions, tris = _split_cube(0.37)
     n = vertex_normals(positions, tris)
