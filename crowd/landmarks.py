@@ -220,16 +220,26 @@ def section(positions: np.ndarray, triangles: np.ndarray, origin, normal,
     so every cut edge has one successor and one predecessor, except at an open boundary. The
     chains are ordered by pointer jumping (list ranking), all at once.
     """
-    p = np.asarray(positions, dtype=np.float64)
     tri = np.asarray(triangles, dtype=np.int64)
     ids = np.nonzero(keep)[0] if keep is not None else np.arange(tri.shape[0])
+    return _section(np.asarray(positions, dtype=np.float64), ids,
+                    np.ascontiguousarray(tri[ids].T), origin, normal)
+
+
+def _section(p: np.ndarray, ids: np.ndarray, corners: np.ndarray, origin, normal
+             ) -> list[Chain]:
+    """`section` of the triangles `ids` (T,), whose corners are (3, T) int64 (one contiguous
+    row per corner: a plane is tested on three 1-D gathers, not on (T, 3) rows)."""
     d = (p - np.asarray(origin, dtype=np.float64)) @ np.asarray(normal, dtype=np.float64)
     above = d >= 0.0
-    s = above[tri[ids]]
-    cut = s.any(axis=1) & ~s.all(axis=1)
-    ids, a, s = ids[cut], tri[ids[cut]], s[cut]
-    if not ids.size:
+    u = above.view(np.uint8)
+    count = np.take(u, corners[0]) + np.take(u, corners[1])
+    count += np.take(u, corners[2])
+    cut = np.nonzero((count > 0) & (count < 3))[0]
+    if not cut.size:
         return []
+    ids, a = ids[cut], corners[:, cut].T
+    s = above[a]
     b, sb = np.roll(a, -1, axis=1), np.roll(s, -1, axis=1)        # edge k is a[k] -> a[k+1]
     rows = np.arange(ids.size)
     k_in, k_out = np.argmax(~s & sb, axis=1), np.argmax(s & ~sb, axis=1)
@@ -375,7 +385,7 @@ class _Analysis:
         self.regions = seg.regions[rep]
         self.up, self.front, self.left = rig.up, rig.front, rig.left
         self.proxies = _Proxies()
-        self._keep: dict[tuple[str, ...], np.ndarray] = {}
+        self._keep: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray]] = {}
 
     def joint(self, role: str) -> np.ndarray:
         """(3,) bind-pose position of a rig role ('spine_top': the top spine joint)."""
@@ -387,16 +397,18 @@ class _Analysis:
         """Height (along the body's up) of points (..., 3)."""
         return np.asarray(x) @ self.up
 
-    def keep(self, regions: tuple[str, ...]) -> np.ndarray:
-        """(T,) bool triangles with all three vertices in `regions`."""
+    def keep(self, regions: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """The triangles with all three vertices in `regions`: their ids (T,) and corners
+        (3, T), as `_section` takes them."""
         if regions not in self._keep:
             inside = np.isin(self.regions, [REGION_ID[r] for r in regions])
-            self._keep[regions] = inside[self.tri].all(axis=1)
+            ids = np.nonzero(inside[self.tri].all(axis=1))[0]
+            self._keep[regions] = ids, np.ascontiguousarray(self.tri[ids].T)
         return self._keep[regions]
 
     def chains(self, regions: tuple[str, ...], origin, normal, key: str) -> list[Chain]:
         try:
-            return section(self.p, self.tri, origin, normal, self.keep(regions))
+            return _section(self.p, *self.keep(regions), origin, normal)
         except ValueError as exc:
             raise LandmarkError(self.name, key, str(exc)) from None
 
