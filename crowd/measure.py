@@ -202,22 +202,33 @@ def hull_perimeter_xy(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None = No
     """`convex_hull_perimeter` on coordinate planes: x, y (B, K) float, hint None, (K,) or
     (B, K) bool -> (perimeter (B,), on_hull (B, K) bool), in the dtype of x."""
     b, k = x.shape
+    if hint is not None and np.ndim(hint) == 2 and b and (hint == hint[:1]).all():
+        hint = hint[0]                          # one hint for all (a fit's first step)
+    if hint is not None and np.ndim(hint) == 1 and np.count_nonzero(hint) >= 3:
+        hint = np.asarray(hint, dtype=bool)
+        per, ok = _hull_from_shared_hint(x, y, hint)
+        perimeter = np.zeros(b, dtype=x.dtype)
+        on_hull = np.zeros((b, k), dtype=bool)
+        perimeter[ok], on_hull[ok] = per[ok], hint
+        if not ok.all():
+            # The few rows it fails take the per-row path, whose check of the same hint also
+            # proves most points inside, so the peel starts from fewer.
+            rows = np.nonzero(~ok)[0]
+            perimeter[rows], on_hull[rows] = _hull_rows(x[rows], y[rows],
+                                                        np.broadcast_to(hint, (rows.size, k)))
+        return perimeter, on_hull
+    return _hull_rows(x, y, hint)
+
+
+def _hull_rows(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """`hull_perimeter_xy` with a hint per row (or none): each row's hint checked on its own,
+    the rows it fails sorted and peeled."""
+    b, k = x.shape
     perimeter = np.zeros(b, dtype=x.dtype)
     on_hull = np.zeros((b, k), dtype=bool)
     todo = np.ones(b, dtype=bool)
     start = np.ones((b, k), dtype=bool)          # points that may be hull vertices
-    if hint is not None and np.ndim(hint) == 1 and np.count_nonzero(hint) >= 3:
-        per, ok = _hull_from_shared_hint(x, y, np.asarray(hint, dtype=bool))
-        perimeter[ok], on_hull[ok], todo = per[ok], hint, ~ok
-        if not todo.any():
-            return perimeter, on_hull
-        x, y = x[todo], y[todo]
-        rows = np.nonzero(todo)[0]
-        # The few rows it fails take the per-row path, whose check of the same hint also
-        # proves most points inside, so the peel starts from fewer.
-        per, flags = hull_perimeter_xy(x, y, np.broadcast_to(hint, x.shape))
-        perimeter[rows], on_hull[rows] = per, flags
-        return perimeter, on_hull
     if hint is not None:
         hint = np.broadcast_to(np.asarray(hint, dtype=bool), (b, k))
         hinted = np.count_nonzero(hint, axis=1) >= 3
