@@ -45,7 +45,7 @@ from .transforms import (
 
 SEXES = ("female", "male")
 POSES = ("a", "t")
-VERSION = 2
+VERSION = 3
 MEANS_PATH = Path(__file__).resolve().parent / "data" / "ansur2_means.json"
 
 GRID_STEP = 0.0095          # metres; surface-nets cell, sets the vertex count (~1.5 area / h^2)
@@ -327,7 +327,7 @@ def _body(sex: str, m: dict[str, float], skel: Skeleton, gain: dict[str, float])
     arm_len = float(np.linalg.norm(wr - sh))
     te = float(np.linalg.norm(el - sh)) / arm_len
     limb = leaf("arm_l", _sweep(sh, wr, (0, 0, 1), [
-        (-0.12, 1.0 * ra, 1.05 * ra, 1.05 * ra, 0, 0, 2.0),
+        (-0.06, 1.0 * ra, 1.05 * ra, 1.05 * ra, 0, 0, 2.0),
         (0.0, 1.0 * ra, 1.05 * ra, 1.05 * ra, 0, 0, 2.0),
         (0.5 * te, 0.93 * ra, 1.07 * ra, 1.0 * ra, 0, 0, 2.0),
         (0.88 * te, 0.78 * ra, 0.78 * ra, 0.82 * ra, 0, 0, 2.0),
@@ -336,8 +336,8 @@ def _body(sex: str, m: dict[str, float], skel: Skeleton, gain: dict[str, float])
         (te + 0.65 * (1 - te), 0.52 * ra, 0.66 * ra, 0.64 * ra, 0, 0, 2.0),
         (1.0, 0.70 * rw, 1.2 * rw, 1.2 * rw, 0, 0, 2.0),
         (1.0 + 0.08 * (1 - te), 0.70 * rw, 1.2 * rw, 1.2 * rw, 0, 0, 2.0)]))
-    deltoid = leaf("arm_l", sdf.Ellipsoid(sh + d * 0.03 + (0, 0.012, 0),
-                                          (0.075, 0.052, 0.056 if female else 0.062),
+    deltoid = leaf("arm_l", sdf.Ellipsoid(sh + d * 0.03,
+                                          (0.055, 0.044, 0.05 if female else 0.056),
                                           np.stack([d, np.cross((0, 0, 1), d), (0, 0, 1)])))
     ax = _hand_axes(d)
     e_, nrm_, th_ = ax
