@@ -10,6 +10,9 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import os
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -561,3 +564,18 @@ def test_cli_measure(capsys):
     table = capsys.readouterr().out
     assert "waist_girth" in table and "waistcircumference" in table and "mm" in table
     assert main(["measure", str(path.with_name("nothing.glb"))]) == 2
+
+
+def test_cli_measure_into_a_closed_pipe():
+    """`crowd measure ... | head` with the reader gone before anything is written: a quiet
+    exit, no traceback (the pipe's read end is closed before the command starts, so its
+    first write fails whatever the timing)."""
+    path = _need(SCENES / "mannequin_female.glb")
+    read, write = os.pipe()
+    os.close(read)
+    try:
+        res = subprocess.run([sys.executable, "-m", "crowd.cli", "measure", str(path)],
+                             stdout=write, stderr=subprocess.PIPE, text=True, timeout=300)
+    finally:
+        os.close(write)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
