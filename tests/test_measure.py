@@ -7,7 +7,6 @@ on a polygonal tube (the polygon's own shortfall is 0.04 % at 64 sides), a manne
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import os
@@ -21,6 +20,7 @@ import pytest
 from scipy.spatial import ConvexHull
 
 from crowd import gltf_io, landmarks
+from crowd.anthropometry import ansur2_survey, survey_keys
 from crowd.cli import main
 from crowd.landmarks import KEYS, LANDMARKS, LandmarkError, analyse, section
 from crowd.measure import (
@@ -473,19 +473,9 @@ def test_a_and_t_pose_bindings_measure_alike(sex):
 
 
 def _ansur_ranges(sex: str) -> dict[str, tuple[float, float]]:
-    with open(_need(ANSUR) / f"ANSUR II {sex.upper()} Public.csv", newline="",
-              encoding="utf-8", errors="replace") as f:
-        rows = list(csv.reader(f))
-    head = [h.strip().lower() for h in rows[0]]
-    col = {name: np.array([float(r[head.index(name)]) for r in rows[1:] if r])
-           for lm in LANDMARKS for name in lm.ansur2_variables()}
-    out = {}
-    for lm in LANDMARKS:
-        names = lm.ansur2_variables()
-        if names:
-            v = col[names[0]] - (col[names[1]] if len(names) > 1 else 0.0)
-            out[lm.key] = (float(v.min()), float(v.max()))
-    return out
+    survey = ansur2_survey(sex, _need(ANSUR))
+    return {k: (float(v.min()), float(v.max()))
+            for k, v in survey_keys(survey, weight=False).items()}
 
 
 # Where a MakeHuman body lies outside the ANSUR II range of its sex, and why it is still an
