@@ -271,17 +271,23 @@ def _measure(ev: _Proxies, x: np.ndarray, girth: str = "hull",
 
 
 def _jacobian(ev: _Proxies, x: np.ndarray, hulls: dict[int, np.ndarray] | None = None
-              ) -> np.ndarray:
+              ) -> tuple[np.ndarray, np.ndarray]:
     """(N, 21, 21) d log measurement_i / d log multiplier_j at x (N, 21), by central
-    differences (hulls: the bodies' own at x, hints for the nudged copies)."""
+    differences, and (N, 21) the log measurements at x, from one measurement of every body
+    and its nudged copies (hulls: the bodies' own at x, hints for the copies too, updated to
+    the bodies' hulls at x)."""
     n, k = x.shape
-    xs = np.repeat(x[:, None, :], 2 * k, axis=1)
+    xs = np.repeat(x[:, None, :], 2 * k + 1, axis=1)              # the last copy: x itself
     for j in range(k):
         xs[:, 2 * j, j] += DIFF_STEP
         xs[:, 2 * j + 1, j] -= DIFF_STEP
-    near = None if hulls is None else {c: np.repeat(h, 2 * k, axis=0) for c, h in hulls.items()}
-    v = np.log(_measure(ev, xs.reshape(-1, k), hulls=near)).reshape(n, 2 * k, k)
-    return np.swapaxes((v[:, 0::2] - v[:, 1::2]) / (2.0 * DIFF_STEP), 1, 2)
+    near = None if hulls is None else {c: np.repeat(h, 2 * k + 1, axis=0)
+                                       for c, h in hulls.items()}
+    v = np.log(_measure(ev, xs.reshape(-1, k), hulls=near)).reshape(n, 2 * k + 1, k)
+    for c, h in (hulls or {}).items():
+        h[...] = near[c][2 * k::2 * k + 1]
+    jac = (v[:, 0:2 * k:2] - v[:, 1:2 * k:2]) / (2.0 * DIFF_STEP)
+    return np.swapaxes(jac, 1, 2), v[:, -1]
 
 
 def template_jacobian(model: BodyModel) -> np.ndarray:
@@ -289,7 +295,7 @@ def template_jacobian(model: BodyModel) -> np.ndarray:
     model)."""
     if "fit_jacobian" not in model.cache:
         model.cache["fit_jacobian"] = _jacobian(_Proxies(model, np.float64),
-                                                np.zeros((1, len(KEYS))))[0]
+                                                np.zeros((1, len(KEYS))))[0][0]
     return model.cache["fit_jacobian"]
 
 
@@ -308,17 +314,20 @@ def _linear_reach(model: BodyModel, target: np.ndarray) -> tuple[np.ndarray, np.
 
 
 def _newton(ev: _Proxies, x: np.ndarray, goal: np.ndarray, iterations: int
-            ) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+            ) -> tuple[np.ndarray, dict[int, np.ndarray], np.ndarray]:
     """Newton with exact (difference) Jacobians for one body: x (1, 21) log multipliers,
-    goal (1, 21) log targets. Returns the last x and its hulls (`Measurer.hull_hints`)."""
+    goal (1, 21) log targets, steps held inside the bounds. Returns the last x, its hulls
+    (`Measurer.hull_hints`) and its Jacobian (21, 21)."""
+    lo, hi = np.log(_BOUNDS)
     hulls = ev.measurer.hull_hints(1)
-    for _ in range(iterations):
-        f = np.log(_measure(ev, x, hulls=hulls)) - goal
-        if np.abs(f).max() < 1e-9:
+    for it in range(iterations + 1):
+        jac, value = _jacobian(ev, x, hulls)
+        f = value - goal
+        if np.abs(f).max() < 1e-9 or it == iterations:
             break
-        step = -np.linalg.lstsq(_jacobian(ev, x, hulls)[0], f[0], rcond=None)[0]
-        x = x + step * min(1.0, MAX_STEP / max(np.abs(step).max(), 1e-300))
-    return x, hulls
+        step = -np.linalg.lstsq(jac[0], f[0], rcond=None)[0]
+        x = np.clip(x + step * min(1.0, MAX_STEP / max(np.abs(step).max(), 1e-300)), lo, hi)
+    return x, hulls, jac[0]
 
 
 class _Curvature:
@@ -353,7 +362,10 @@ class _Curvature:
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """(N, 21, 21) Jacobians at x (N, 21)."""
-        return self.j0[None] + np.einsum("kij,nj->nki", self.hess, x - self.start)
+        k = self.j0.shape[0]
+        # One (N, k) @ (k, k k) product (BLAS) rather than einsum's loops: 15x faster.
+        d = (x - self.start) @ self.hess.reshape(k * k, k).T
+        return self.j0[None] + d.reshape(-1, k, k)
 
     def guess(self, goal: np.ndarray, x: np.ndarray) -> np.ndarray:
         """Better first guesses than the linear model's x (N, 21) for log targets goal (N, 21):
@@ -365,7 +377,8 @@ class _Curvature:
         q = x
         for _ in range(CURVATURE_NEWTON):
             d = q - self.start
-            r = self.f0 + d @ self.j0.T + 0.5 * np.einsum("kij,ni,nj->nk", self.hess, d, d)
+            dd = (d[:, :, None] * d[:, None, :]).reshape(d.shape[0], -1)       # (N, k k)
+            r = self.f0 + d @ self.j0.T + 0.5 * dd @ self.hess.reshape(len(self.f0), -1).T
             jac, rhs = self(q), (r - goal)[..., None]
             try:
                 step = np.linalg.solve(jac, rhs)
@@ -403,7 +416,7 @@ def _levenberg_broyden(f, x: np.ndarray, jac: np.ndarray,
     while active.size and it < max_iter:
         it += 1
         ra, ja = r[active], jac[active]
-        jtj = np.einsum("nki,nkj->nij", ja, ja)
+        jtj = np.matmul(np.swapaxes(ja, 1, 2), ja)
         damp = mu[active, None, None] * (np.diagonal(jtj, axis1=1, axis2=2)[:, None, :]
                                          * eye + 1e-12 * eye)
         a, g = jtj + damp, np.einsum("nki,nk->ni", ja, ra)
@@ -459,9 +472,9 @@ def _solve(model: BodyModel, target: np.ndarray, tol: float, max_iter: int
     start = np.zeros((1, k))
     hulls = model.measurer.hull_hints(1)
     if n > 1:
-        start, hulls = _newton(ev64, start, goal.mean(axis=0, keepdims=True), MEAN_NEWTON)
-        start = np.clip(start, lo, hi)
-    j0 = _jacobian(ev64, start, hulls)[0] if n > 1 else template_jacobian(model)
+        start, hulls, j0 = _newton(ev64, start, goal.mean(axis=0, keepdims=True), MEAN_NEWTON)
+    else:
+        j0 = template_jacobian(model)
     # Each body's first guess: the mean body moved by the linear model there (start solves
     # the mean target, so r(start) for body i is the mean's log target minus its own) ...
     mean = goal.mean(axis=0, keepdims=True)
