@@ -24,6 +24,7 @@ from crowd.anthropometry import ansur2_survey, survey_keys
 from crowd.cli import main
 from crowd.landmarks import KEYS, LANDMARKS, LandmarkError, analyse, section
 from crowd.measure import (
+    Girth,
     MeasureError,
     convex_hull_perimeter,
     loop_girth,
@@ -317,6 +318,23 @@ def test_measure_shapes_and_errors(makehuman_female):
         m.measure(t.positions[:-1])
     with pytest.raises(MeasureError, match="girth must be"):
         m.measure(t.positions, girth="tape")
+
+
+def test_measurer_refuses_indices_out_of_range():
+    """Measuring gathers without numpy's bounds checks, so a Measurer checks its indices once,
+    when it is made."""
+    _, m = _analysed(SCENES / "mannequin_female.glb")
+    bad = m.edge_ij.copy()
+    bad[3, 1] = m.vertices.shape[0]
+    with pytest.raises(MeasureError, match=r"mannequin_female.glb: edge_ij must index \[0, "):
+        dataclasses.replace(m, edge_ij=bad)
+    with pytest.raises(MeasureError, match="cut_ab must index"):
+        dataclasses.replace(m, cut_ab=m.cut_ab - m.cut_ab.min() - 1)
+    girth = next(k for k, prog in enumerate(m.programs) if isinstance(prog, Girth))
+    programs = list(m.programs)
+    programs[girth] = Girth(m.programs[girth].points + 10 ** 6, m.programs[girth].hint)
+    with pytest.raises(MeasureError, match="program points must index"):
+        dataclasses.replace(m, programs=tuple(programs))
 
 
 def test_only_proxy_vertices_matter(makehuman_female):
