@@ -179,7 +179,11 @@ def _hull_from_shared_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
     alone (a template's hull tried on its deformed copies): the same tests, without finding
     each row's neighbours. A hinted point that is a copy of its hinted predecessor in some row
     (within HULL_TURN_ULPS, as in `_hull_from_hint`) leaves the hint for every row and has
-    to be inside like the other points. Returns (perimeter (B,), ok (B,) bool)."""
+    to be inside like the other points. Returns (perimeter (B,), ok (B,) bool, inside (B, K)
+    bool: the points proven inside as in `_hull_from_hint`, or None where copies left the hint:
+    then a row without them may still pass its own check)."""
+    b, k = x.shape
+    shared = hint
     eps = _turn_eps(x, y)[:, None]
     cx, cy = x.mean(axis=1, keepdims=True), y.mean(axis=1, keepdims=True)
     while True:
@@ -209,7 +213,12 @@ def _hull_from_shared_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
         inside &= px * by - py * bx >= -eps                       # left of b -> c
         inside &= (bx - ax) * (py - ay) - (by - ay) * (px - ax) >= -eps  # left of a -> b
         ok &= inside.all(axis=1)
-    return np.sqrt(length2).sum(axis=1), ok
+    proven = None
+    if hint is shared:
+        proven = np.zeros((b, k), dtype=bool)
+        if rest.size:
+            proven[:, rest] = inside
+    return np.sqrt(length2).sum(axis=1), ok, proven
 
 
 def hull_perimeter_xy(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None = None
@@ -221,27 +230,28 @@ def hull_perimeter_xy(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None = No
         hint = hint[0]                          # one hint for all (a fit's first step)
     if hint is not None and np.ndim(hint) == 1 and np.count_nonzero(hint) >= 3:
         hint = np.asarray(hint, dtype=bool)
-        per, ok = _hull_from_shared_hint(x, y, hint)
+        per, ok, inside = _hull_from_shared_hint(x, y, hint)
         perimeter = np.zeros(b, dtype=x.dtype)
         on_hull = np.zeros((b, k), dtype=bool)
         perimeter[ok], on_hull[ok] = per[ok], hint
         rows = np.nonzero(~ok)[0]
-        if rows.size:
-            # The rows it fails take the per-row path, whose check of the same hint also
-            # proves most points inside, so the peel starts from fewer: first one of them,
-            # whose hull is then the shared hint of the others (copies of one body nudged
-            # apart, as in a Jacobian, mostly share it), then the others it fails.
-            perimeter[rows[:1]], on_hull[rows[:1]] = _hull_rows(x[rows[:1]], y[rows[:1]],
-                                                                hint[None])
-            rest = rows[1:]
+        if rows.size and inside is None:
+            perimeter[rows], on_hull[rows] = _hull_rows(x[rows], y[rows],
+                                                        np.broadcast_to(hint, (rows.size, k)))
+        elif rows.size:
+            # The rows it fails are sorted and peeled from the points it did not prove inside:
+            # first one of them, whose hull is then the shared hint of the others (copies of
+            # one body nudged apart, as in a Jacobian, mostly share it), then the others.
+            perimeter[rows[:1]], on_hull[rows[:1]] = _sort_and_peel(x[rows[:1]], y[rows[:1]],
+                                                                    ~inside[rows[:1]])
+            rest, start = rows[1:], ~inside[rows[1:]]
             if rest.size and np.count_nonzero(on_hull[rows[0]]) >= 3:
                 near = on_hull[rows[0]]
-                per, ok = _hull_from_shared_hint(x[rest], y[rest], near)
+                per, ok, _ = _hull_from_shared_hint(x[rest], y[rest], near)
                 perimeter[rest[ok]], on_hull[rest[ok]] = per[ok], near
-                rest = rest[~ok]
+                rest, start = rest[~ok], start[~ok]
             if rest.size:
-                perimeter[rest], on_hull[rest] = _hull_rows(x[rest], y[rest],
-                                                            np.broadcast_to(hint, (rest.size, k)))
+                perimeter[rest], on_hull[rest] = _sort_and_peel(x[rest], y[rest], start)
         return perimeter, on_hull
     return _hull_rows(x, y, hint)
 
@@ -266,19 +276,25 @@ def _hull_rows(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None
             todo[rows[ok]] = False
             start[rows] = ~inside
     if todo.any():
-        # In float64 whatever the input: one rounding that flips a near-straight turn in a thin
-        # slice would cost more than the bit.
-        sx, sy = x[todo].astype(np.float64), y[todo].astype(np.float64)
-        dx, dy = sx - sx.mean(axis=1, keepdims=True), sy - sy.mean(axis=1, keepdims=True)
-        # By angle about the centroid; at equal angles nearest first.
-        order = np.lexsort((dx * dx + dy * dy, np.arctan2(dy, dx)), axis=-1)
-        ox, oy = np.take_along_axis(sx, order, axis=1), np.take_along_axis(sy, order, axis=1)
-        per, alive = _peel(ox, oy, np.take_along_axis(start[todo], order, axis=1))
-        perimeter[todo] = per
-        flags = np.zeros(alive.shape, dtype=bool)
-        np.put_along_axis(flags, order, alive, axis=1)
-        on_hull[todo] = flags
+        perimeter[todo], on_hull[todo] = _sort_and_peel(x[todo], y[todo], start[todo])
     return perimeter, on_hull
+
+
+def _sort_and_peel(x: np.ndarray, y: np.ndarray, start: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Hulls of rows of points in any order: x, y (B, K), start (B, K) bool the points that
+    may be hull vertices. Returns (perimeter (B,), on_hull (B, K) bool)."""
+    # In float64 whatever the input: one rounding that flips a near-straight turn in a thin
+    # slice would cost more than the bit.
+    sx, sy = x.astype(np.float64), y.astype(np.float64)
+    dx, dy = sx - sx.mean(axis=1, keepdims=True), sy - sy.mean(axis=1, keepdims=True)
+    # By angle about the centroid; at equal angles nearest first.
+    order = np.lexsort((dx * dx + dy * dy, np.arctan2(dy, dx)), axis=-1)
+    ox, oy = np.take_along_axis(sx, order, axis=1), np.take_along_axis(sy, order, axis=1)
+    per, alive = _peel(ox, oy, np.take_along_axis(start, order, axis=1))
+    on_hull = np.zeros(alive.shape, dtype=bool)
+    np.put_along_axis(on_hull, order, alive, axis=1)
+    return per.astype(x.dtype), on_hull
 
 
 def convex_hull_perimeter(points: np.ndarray, hint: np.ndarray | None = None
