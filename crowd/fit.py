@@ -87,7 +87,8 @@ STALL_STEPS = 4      # ... over this many steps (it cannot get closer: unreachab
 MU_START = 1e-6     # Levenberg-Marquardt damping, relative to diag(J^T J): its floor ...
 MU_DOWN, MU_UP = 0.2, 8.0   # ... its change after a step that helped / did not ...
 MU_MAX = 1e4        # ... and where a body gives up
-DIFF_STEP = 1e-4     # log-multiplier step of the central differences
+DIFF_STEP = 1e-4     # log-multiplier step of the central differences (float64 proxies) ...
+DIFF_STEP32 = 1e-3   # ... and on float32 proxies: rounding (~1e-7) over the step stays ~1e-4
 CURVATURE_STEP = 0.03  # difference step of the mean body's second derivatives (log multiplier)
 # ... measured from this many bodies on (they cost about 250 bodies' measurements)
 CURVATURE_BODIES = 100
@@ -277,16 +278,17 @@ def _jacobian(ev: _Proxies, x: np.ndarray, hulls: dict[int, np.ndarray] | None =
     and its nudged copies (hulls: the bodies' own at x, hints for the copies too, updated to
     the bodies' hulls at x)."""
     n, k = x.shape
+    step = DIFF_STEP32 if ev.dtype == np.float32 else DIFF_STEP
     xs = np.repeat(x[:, None, :], 2 * k + 1, axis=1)              # the last copy: x itself
     for j in range(k):
-        xs[:, 2 * j, j] += DIFF_STEP
-        xs[:, 2 * j + 1, j] -= DIFF_STEP
+        xs[:, 2 * j, j] += step
+        xs[:, 2 * j + 1, j] -= step
     near = None if hulls is None else {c: np.repeat(h, 2 * k + 1, axis=0)
                                        for c, h in hulls.items()}
     v = np.log(_measure(ev, xs.reshape(-1, k), hulls=near)).reshape(n, 2 * k + 1, k)
     for c, h in (hulls or {}).items():
         h[...] = near[c][2 * k::2 * k + 1]
-    jac = (v[:, 0:2 * k:2] - v[:, 1:2 * k:2]) / (2.0 * DIFF_STEP)
+    jac = (v[:, 0:2 * k:2] - v[:, 1:2 * k:2]) / (2.0 * step)
     return np.swapaxes(jac, 1, 2), v[:, -1]
 
 
@@ -323,7 +325,7 @@ def _newton(ev: _Proxies, x: np.ndarray, goal: np.ndarray, iterations: int
     for it in range(iterations + 1):
         jac, value = _jacobian(ev, x, hulls)
         f = value - goal
-        if np.abs(f).max() < 1e-9 or it == iterations:
+        if np.abs(f).max() < (1e-6 if ev.dtype == np.float32 else 1e-9) or it == iterations:
             break
         step = -np.linalg.lstsq(jac[0], f[0], rcond=None)[0]
         x = np.clip(x + step * min(1.0, MAX_STEP / max(np.abs(step).max(), 1e-300)), lo, hi)
@@ -467,12 +469,11 @@ def _solve(model: BodyModel, target: np.ndarray, tol: float, max_iter: int
     n, k = target.shape
     lo, hi = np.log(_BOUNDS)
     goal = np.log(target)
-    ev64 = _Proxies(model, np.float64)
     ev = _Proxies(model, np.float32)
     start = np.zeros((1, k))
     hulls = model.measurer.hull_hints(1)
     if n > 1:
-        start, hulls, j0 = _newton(ev64, start, goal.mean(axis=0, keepdims=True), MEAN_NEWTON)
+        start, hulls, j0 = _newton(ev, start, goal.mean(axis=0, keepdims=True), MEAN_NEWTON)
     else:
         j0 = template_jacobian(model)
     # Each body's first guess: the mean body moved by the linear model there (start solves
