@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
 
-from crowd import gltf_io, landmarks
+from crowd import gltf_io, landmarks, measure
 from crowd.anthropometry import ansur2_survey, survey_keys
 from crowd.cli import main
 from crowd.landmarks import KEYS, LANDMARKS, LandmarkError, analyse, section
@@ -335,6 +335,25 @@ def test_measurer_refuses_indices_out_of_range():
     programs[girth] = Girth(m.programs[girth].points + 10 ** 6, m.programs[girth].hint)
     with pytest.raises(MeasureError, match="program points must index"):
         dataclasses.replace(m, programs=tuple(programs))
+
+
+def test_threaded_chunks_measure_as_one(monkeypatch):
+    """Bodies measured in chunks on several threads, each chunk writing its bodies' hull hints
+    back, give what one thread measuring them all in one chunk gives, hulls included."""
+    t, m = _analysed(SCENES / "mannequin_female.glb")
+    rng = np.random.default_rng(3)
+    p = t.positions[m.vertices][None] * rng.uniform(0.8, 1.2, (300, 1, 3))
+    p = (p + rng.normal(0.0, 0.002, p.shape)).astype(np.float32)   # hulls change: 2 mm noise
+    hulls = m.hull_hints(300)
+    monkeypatch.setattr(measure, "_cores", lambda: 2)            # two chunks of 150 bodies
+    threaded = m.measure_proxies(p, hulls=hulls)
+    monkeypatch.setattr(measure, "_cores", lambda: 1)
+    monkeypatch.setattr(measure, "CHUNK_POINTS", 10 ** 9)
+    alone = m.hull_hints(300)
+    np.testing.assert_array_equal(threaded, m.measure_proxies(p, hulls=alone))
+    for k in hulls:
+        np.testing.assert_array_equal(hulls[k], alone[k])
+    assert any((h != m.programs[k].hint).any() for k, h in hulls.items())  # hints were updated
 
 
 def test_only_proxy_vertices_matter(makehuman_female):
