@@ -71,8 +71,14 @@ class MeasureError(CrowdError, ValueError):
 
 def _turn_eps(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """(B,) the smallest turn (cross product) counted as a turn, per row of (B, K) x, y."""
-    size = np.maximum(np.ptp(x, axis=1), np.ptp(y, axis=1))
+    size = np.maximum(x.max(axis=1) - x.min(axis=1), y.max(axis=1) - y.min(axis=1))
     return HULL_TURN_ULPS * np.finfo(x.dtype).eps * size * size
+
+
+def _next(a: np.ndarray) -> np.ndarray:
+    """(B, K) -> each row's entries shifted one to the left, cyclically (np.roll(a, -1, 1)
+    without its Python-level overhead, which counts on small calls)."""
+    return np.concatenate((a[:, 1:], a[:, :1]), axis=1)
 
 
 def _cyclic_neighbours(alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -185,11 +191,11 @@ def _hull_from_shared_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
     b, k = x.shape
     shared = hint
     eps = _turn_eps(x, y)[:, None]
-    cx, cy = x.mean(axis=1, keepdims=True), y.mean(axis=1, keepdims=True)
+    cx, cy = x.sum(axis=1, keepdims=True) / x.shape[1], y.sum(axis=1, keepdims=True) / x.shape[1]
     while True:
         hv = np.nonzero(hint)[0]
         ax, ay = x[:, hv] - cx, y[:, hv] - cy                     # (B, H) vertices about c
-        bx, by = np.roll(ax, -1, axis=1), np.roll(ay, -1, axis=1)  # each edge's far end
+        bx, by = _next(ax), _next(ay)                             # each edge's far end
         ex, ey = bx - ax, by - ay
         length2 = ex * ex + ey * ey
         copy = (length2 <= HULL_TURN_ULPS * np.finfo(x.dtype).eps * eps).any(axis=0)
@@ -198,7 +204,7 @@ def _hull_from_shared_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
         hint = hint.copy()
         hint[np.roll(hv, -1)[copy]] = False
     rest = np.nonzero(~hint)[0]
-    fx, fy = np.roll(ex, -1, axis=1), np.roll(ey, -1, axis=1)     # the edge after
+    fx, fy = _next(ex), _next(ey)                                 # the edge after
     turn = ex * fy - ey * fx
     ok = ((turn > eps) | ((turn >= -eps) & (ex * fx + ey * fy >= 0))).all(axis=1)
     ok &= (ex * ay - ey * ax <= eps).all(axis=1)                  # c left of every edge
@@ -344,7 +350,8 @@ def plane_coordinates(loops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     u = np.stack([q0[:, 0], q1[:, 0], q2[:, 0]])
     u -= (u * n).sum(axis=0) * n
     u /= np.maximum(np.sqrt((u * u).sum(axis=0)), np.finfo(u.dtype).tiny)
-    v = np.cross(n, u, axis=0)
+    v = np.stack([n[1] * u[2] - n[2] * u[1], n[2] * u[0] - n[0] * u[2],
+                  n[0] * u[1] - n[1] * u[0]])                      # n x u
     # One einsum pass per axis: 6x faster than its three products and two sums.
     return np.einsum("dbk,db->bk", q, u), np.einsum("dbk,db->bk", q, v)
 
@@ -634,7 +641,7 @@ class Measurer:
     def _cols(a: np.ndarray, ids: np.ndarray) -> np.ndarray:
         """a[..., ids]: a view when ids are consecutive (a slice loop's points are), else a
         copy."""
-        if ids.size and ids[-1] - ids[0] == ids.size - 1 and (np.diff(ids) == 1).all():
+        if ids.size and ids[-1] - ids[0] == ids.size - 1 and (ids[1:] - ids[:-1] == 1).all():
             return a[..., ids[0]:ids[-1] + 1]
         return np.take(a, ids, axis=-1, mode="clip")
 
