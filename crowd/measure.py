@@ -43,8 +43,9 @@ GIRTH_MODES = ("hull", "polygon")
 # A turn (cross product) at a hull vertex counts as straight below this many float ulps of the
 # slice's squared size: points in line may stay on a hull edge (they do not change its length)
 # and rounding never removes a true vertex. At float32 a point then counts as on an edge when
-# it is within 8e-6 size^2 / |edge| of it (3 µm for a 40 cm slice's longest edges), which moves
-# a perimeter by far less (the change is second order).
+# it is within 8e-6 size^2 / |edge| of it (3 µm for a 40 cm slice's longest edges, tens of µm
+# beside a chord of 1-2 cm), which moves a perimeter by far less (second order: under 1 µm for
+# such a chord).
 HULL_TURN_ULPS = 64
 # Bodies are measured in chunks of about this many (body, proxy point) pairs, bounding the
 # temporaries to a few hundred MB.
@@ -379,7 +380,7 @@ def _loop_girth(q: np.ndarray, hint: np.ndarray | None, girth: str) -> np.ndarra
         return hull_perimeter_xy(x, y, hint)[0]
     if girth != "polygon":
         raise MeasureError(f"girth must be one of {GIRTH_MODES}, got {girth!r}")
-    dx, dy = np.roll(x, -1, axis=1) - x, np.roll(y, -1, axis=1) - y
+    dx, dy = _next(x) - x, _next(y) - y
     return np.sqrt(dx * dx + dy * dy).sum(axis=1)
 
 
