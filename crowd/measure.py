@@ -40,13 +40,14 @@ from .errors import CrowdError
 
 MM_PER_M = 1000.0  # templates are in metres (glTF), measurements in millimetres (ANSUR)
 GIRTH_MODES = ("hull", "polygon")
-# A turn (cross product) at a hull vertex counts as straight below this many float ulps of the
-# slice's squared size: points in line may stay on a hull edge (they do not change its length)
-# and rounding never removes a true vertex. At float32 a point then counts as on an edge when
-# it is within 8e-6 size^2 / |edge| of it (3 µm for a 40 cm slice's longest edges, tens of µm
-# beside a chord of 1-2 cm), which moves a perimeter by far less (second order: under 1 µm for
-# such a chord).
-HULL_TURN_ULPS = 64
+# Hull tests work within tol, this many float ulps of the slice's size (2.7 µm for a 36 cm
+# slice in float32, 5e-15 m in float64: far above the rounding of coordinates taken about the
+# slice's centre). Points closer than tol count as copies, and a hint is taken for a body's
+# hull when each of its corners that does not plainly turn left, and each point it leaves
+# outside, changes the perimeter by at most tol / 2: a bound on the perimeter itself, where a
+# bound on cross products admitted points far outside short chords (0.2 mm of girth lost on
+# bodies jittered by 2 mm, up to 30 µm on fitted ones).
+HULL_ULPS = 64
 # Bodies are measured in chunks of about this many (body, proxy point) pairs, bounding the
 # temporaries to a few hundred MB.
 CHUNK_POINTS = 2_000_000
@@ -70,10 +71,11 @@ class MeasureError(CrowdError, ValueError):
 
 # --- convex hulls of many polygons at once -------------------------------------------------
 
-def _turn_eps(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """(B,) the smallest turn (cross product) counted as a turn, per row of (B, K) x, y."""
+def _tolerance(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(B,) HULL_ULPS ulps of each row's size, for (B, K) x, y: the distance within which a
+    point counts as on a line or as a copy."""
     size = np.maximum(x.max(axis=1) - x.min(axis=1), y.max(axis=1) - y.min(axis=1))
-    return HULL_TURN_ULPS * np.finfo(x.dtype).eps * size * size
+    return HULL_ULPS * np.finfo(x.dtype).eps * size
 
 
 def _next(a: np.ndarray) -> np.ndarray:
@@ -116,18 +118,20 @@ def _peel(x: np.ndarray, y: np.ndarray, alive: np.ndarray
     a dent loses only its end points each round, so start with `alive` as small as is known.
     """
     b, k = x.shape
-    eps = _turn_eps(x, y)[:, None]
+    tol = _tolerance(x, y)[:, None]
     alive = alive.copy()
     rows = np.arange(b)
     while rows.size:
-        a, xs, ys, e = alive[rows], x[rows], y[rows], eps[rows]
+        a, xs, ys, t = alive[rows], x[rows], y[rows], tol[rows]
         prev, nxt = _cyclic_neighbours(a)
         ux, uy = xs - xs.take(prev, mode="clip"), ys - ys.take(prev, mode="clip")
         vx, vy = xs.take(nxt, mode="clip") - xs, ys.take(nxt, mode="clip") - ys
+        lu = np.sqrt(ux * ux + uy * uy)            # each edge's length, at its far end
         turn = ux * vy - uy * vx
-        right = a & (turn < -e)
-        flat = a & ~right & (turn <= e) & (ux * vx + uy * vy >= 0)
-        apart = ux * ux + uy * uy > e                 # not a copy of its predecessor
+        bend = t * (lu + lu.take(nxt, mode="clip"))  # in line within tol of the edges' lines
+        right = a & (turn < -bend)
+        flat = a & ~right & (turn <= bend) & (ux * vx + uy * vy >= 0)
+        apart = lu > t                                # not a copy of its predecessor
         pop = right | (flat & (apart | ~(right | flat).take(prev, mode="clip")))
         alive[rows] = a & ~pop
         rows = rows[pop.any(axis=1)]
@@ -136,102 +140,133 @@ def _peel(x: np.ndarray, y: np.ndarray, alive: np.ndarray
     return np.where(alive, np.sqrt(dx * dx + dy * dy), 0.0).sum(axis=1), alive
 
 
+def _convex_corners(ex: np.ndarray, ey: np.ndarray, elength: np.ndarray, fx: np.ndarray,
+                    fy: np.ndarray, flength: np.ndarray, tol: np.ndarray) -> np.ndarray:
+    """Corners from edges e to f (same shapes; lengths given) that a hull may have: turning
+    left, or so nearly straight on that cutting the corner would shorten the polygon by at
+    most tol / 2 (tol (B, 1), `_tolerance`). A corner that turns back is never one."""
+    sx, sy = ex + fx, ey + fy
+    return (ex * fy - ey * fx > tol * (elength + flength)) | (
+        elength + flength - np.sqrt(sx * sx + sy * sy) <= 0.5 * tol)
+
+
+def _on_the_inside(ax: np.ndarray, ay: np.ndarray, ex: np.ndarray, ey: np.ndarray,
+                   length: np.ndarray, px: np.ndarray, py: np.ndarray, tol: np.ndarray
+                   ) -> np.ndarray:
+    """Points p left of edges a -> a + e (all (B, M); `length` |e|), or so little right of
+    them that the hull through p would be at most tol / 2 (tol (B, 1)) longer."""
+    qx, qy = px - ax, py - ay
+    left = ex * qy - ey * qx >= 0
+    r, c = np.nonzero(~left)                                      # few: check them alone
+    if r.size:
+        qx, qy, ex, ey = qx[r, c], qy[r, c], ex[r, c], ey[r, c]
+        bx, by = ex - qx, ey - qy                                 # p -> a + e
+        detour = np.sqrt(qx * qx + qy * qy) + np.sqrt(bx * bx + by * by) - length[r, c]
+        left[r, c] = detour <= 0.5 * tol[r, 0]
+    return left
+
+
 def _hull_from_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Try given hull vertices as each row's hull.
 
-    x, y : (B, K) float in a cyclic order round the rows' centroids (a slice loop's, or any
-        order a row's previous hull was found in); hint : (B, K) bool, at least 3 set per row.
+    x, y : (B, K) float about the rows' centroids c (the origin), in a cyclic order round c (a
+        slice loop's, or any order a row's previous hull was found in); hint : (B, K) bool,
+        at least 3 set per row.
     Returns (perimeter (B,), ok (B,) bool, inside (B, K) bool, hint (B, K) bool: the hint
-    less copies of their hinted predecessor, within HULL_TURN_ULPS of the slice's size, whose
-    zero edges would hide a turn; they join the other points). A point is inside when it is
-    no hint and lies in the triangle (c, a, b) of the row's centroid c and the hinted points a,
-    b it sits between in the cyclic order: c is inside the hull, so such a point is not a hull
-    vertex whatever else holds. Where ok, the hinted points form a convex polygon Q that winds
-    once counter-clockwise round c and every other point is inside; those triangles tile Q, so
-    Q holds every point and is the hull, of the perimeter returned.
+    less copies of their hinted predecessor (within `_tolerance`), whose zero edges would hide
+    a turn; they join the other points). A point is inside when it is no hint and lies in the
+    triangle (c, a, b) of c and the hinted points a, b it sits between in the cyclic order
+    (or outside a -> b by so little that a hull through it would be at most tol / 2 longer):
+    c is inside the hull, so such a point is not a hull vertex whatever else holds. Where ok,
+    the hinted points form a polygon Q that winds once counter-clockwise round c, convex but
+    for corners worth at most tol / 2 of perimeter each, and every other point is inside;
+    those triangles tile Q, so Q holds every point and is the hull, of the perimeter
+    returned, to within tol / 2 per corner or point let through.
     """
-    eps = _turn_eps(x, y)[:, None]
-    px, py = x - x.mean(axis=1, keepdims=True), y - y.mean(axis=1, keepdims=True)
+    tol = _tolerance(x, y)[:, None]
     prev, nxt = _cyclic_neighbours(hint)
-    ux, uy = px - px.take(prev, mode="clip"), py - py.take(prev, mode="clip")
-    copy = hint & (ux * ux + uy * uy <= HULL_TURN_ULPS * np.finfo(x.dtype).eps * eps)
+    ux, uy = x - x.take(prev, mode="clip"), y - y.take(prev, mode="clip")
+    copy = hint & (ux * ux + uy * uy <= tol * tol)
     if copy.any():
         hint = hint & ~copy
         prev, nxt = _cyclic_neighbours(hint)
-        ux, uy = px - px.take(prev, mode="clip"), py - py.take(prev, mode="clip")
-    ax, ay = px.take(prev, mode="clip"), py.take(prev, mode="clip")
-    bx, by = px.take(nxt, mode="clip"), py.take(nxt, mode="clip")
-    # At a hinted point p: its edges a -> p -> b turn left (or go straight on, never back)
-    # and keep c on their left.
-    vx, vy = bx - px, by - py
-    turn = ux * vy - uy * vx
-    vertex_ok = ((turn > eps) | ((turn >= -eps) & (ux * vx + uy * vy >= 0))) & (
-        vx * py - vy * px <= eps)
+        ux, uy = x - x.take(prev, mode="clip"), y - y.take(prev, mode="clip")
+    ax, ay = x.take(prev, mode="clip"), y.take(prev, mode="clip")
+    bx, by = x.take(nxt, mode="clip"), y.take(nxt, mode="clip")
+    # At a hinted point p: its edges a -> p -> b make a convex corner and keep c on their left.
+    vx, vy = bx - x, by - y
+    lv = np.sqrt(vx * vx + vy * vy)
+    vertex_ok = _convex_corners(ux, uy, np.sqrt(ux * ux + uy * uy), vx, vy, lv, tol) & (
+        vx * y - vy * x <= 0)
     # ... and the edges wind once round c (all turns left with c inside also holds for a
     # pentagram): with c on their left, edges cross the ray from c along +x upwards only, so
     # the winding number is the count of edges that cross the line y = 0 upwards.
-    winding = np.count_nonzero(hint & (py < 0) & (by >= 0), axis=1)
+    winding = np.count_nonzero(hint & (y < 0) & (by >= 0), axis=1)
     ok = np.where(hint, vertex_ok, True).all(axis=1) & (winding == 1)
-    inside = ~hint & (ax * py - ay * px >= -eps)                  # left of c -> a
-    inside &= px * by - py * bx >= -eps                           # left of b -> c
-    inside &= (bx - ax) * (py - ay) - (by - ay) * (px - ax) >= -eps  # left of a -> b
+    inside = ~hint & (ax * y - ay * x >= 0)                       # left of c -> a
+    inside &= x * by - y * bx >= 0                                # left of b -> c
+    inside &= _on_the_inside(ax, ay, bx - ax, by - ay, lv.take(prev, mode="clip"), x, y,
+                             tol)                                 # of a -> b (a's edge)
     ok &= (hint | inside).all(axis=1)
-    return np.where(hint, np.sqrt(vx * vx + vy * vy), 0.0).sum(axis=1), ok, inside, hint
+    return np.where(hint, lv, 0.0).sum(axis=1), ok, inside, hint
 
 
 def _hull_from_shared_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
                            ) -> tuple[np.ndarray, np.ndarray]:
     """`_hull_from_hint` for one hint (K,) bool shared by every row, on the hinted columns
     alone (a template's hull tried on its deformed copies): the same tests, without finding
-    each row's neighbours. A hinted point that is a copy of its hinted predecessor in some row
-    (within HULL_TURN_ULPS, as in `_hull_from_hint`) leaves the hint for every row and has
-    to be inside like the other points. Returns (perimeter (B,), ok (B,) bool, inside (B, K)
-    bool: the points proven inside as in `_hull_from_hint`, or None where copies left the hint:
-    then a row without them may still pass its own check)."""
+    each row's neighbours, and with the tolerance of the hinted points' size (the hull's, where
+    they are the hull). A hinted point that is a copy of its hinted predecessor in some row
+    leaves the hint for every row and has to be inside like the other points. Returns
+    (perimeter (B,), ok (B,) bool, inside (B, K) bool: the points proven inside as in
+    `_hull_from_hint`, or None where copies left the hint: then a row without them may still
+    pass its own check)."""
     b, k = x.shape
     shared = hint
-    eps = _turn_eps(x, y)[:, None]
-    cx, cy = x.sum(axis=1, keepdims=True) / x.shape[1], y.sum(axis=1, keepdims=True) / x.shape[1]
+    tol = None
     while True:
-        hv = np.nonzero(hint)[0]
-        ax, ay = x[:, hv] - cx, y[:, hv] - cy                     # (B, H) vertices about c
-        bx, by = _next(ax), _next(ay)                             # each edge's far end
-        ex, ey = bx - ax, by - ay
-        length2 = ex * ex + ey * ey
-        copy = (length2 <= HULL_TURN_ULPS * np.finfo(x.dtype).eps * eps).any(axis=0)
+        hv = np.flatnonzero(hint)
+        ax, ay = x.take(hv, axis=1, mode="clip"), y.take(hv, axis=1, mode="clip")  # (B, H)
+        if tol is None:
+            tol = _tolerance(ax, ay)[:, None]
+        ex, ey = _next(ax) - ax, _next(ay) - ay                   # each edge, from its start
+        length = np.sqrt(ex * ex + ey * ey)
+        copy = (length <= tol).any(axis=0)
         if not copy.any() or hv.size - np.count_nonzero(copy) < 3:
             break
         hint = hint.copy()
         hint[np.roll(hv, -1)[copy]] = False
-    rest = np.nonzero(~hint)[0]
-    fx, fy = _next(ex), _next(ey)                                 # the edge after
-    turn = ex * fy - ey * fx
-    ok = ((turn > eps) | ((turn >= -eps) & (ex * fx + ey * fy >= 0))).all(axis=1)
-    ok &= (ex * ay - ey * ax <= eps).all(axis=1)                  # c left of every edge
-    ok &= np.count_nonzero((ay < 0) & (by >= 0), axis=1) == 1     # once round c
-    ok &= (length2 > HULL_TURN_ULPS * np.finfo(x.dtype).eps * eps).all(axis=1)
+    fx, fy, flength = _next(ex), _next(ey), _next(length)         # the edge after
+    ok = _convex_corners(ex, ey, length, fx, fy, flength, tol).all(axis=1)
+    ok &= (ex * ay - ey * ax <= 0).all(axis=1)                    # c left of every edge
+    ok &= np.count_nonzero((ay < 0) & (_next(ay) >= 0), axis=1) == 1  # once round c
+    ok &= (length > tol).all(axis=1)
+    rest = np.flatnonzero(~hint)
     if rest.size:
         # The edge each other point sits after (points before the first vertex: the last).
         edge = (np.searchsorted(hv, rest) - 1) % hv.size
-        px, py = x[:, rest] - cx, y[:, rest] - cy                 # (B, K - H)
-        ax, ay, bx, by = (v[:, edge] for v in (ax, ay, bx, by))
-        inside = ax * py - ay * px >= -eps                        # left of c -> a
-        inside &= px * by - py * bx >= -eps                       # left of b -> c
-        inside &= (bx - ax) * (py - ay) - (by - ay) * (px - ax) >= -eps  # left of a -> b
+        px, py = x.take(rest, axis=1, mode="clip"), y.take(rest, axis=1, mode="clip")
+        ax, ay, ex, ey = (v.take(edge, axis=1, mode="clip") for v in (ax, ay, ex, ey))
+        cross = ax * py - ay * px
+        inside = cross >= 0                                       # left of c -> a
+        inside &= px * ey - py * ex >= cross                      # left of b = a + e -> c
+        inside &= _on_the_inside(ax, ay, ex, ey, length.take(edge, axis=1, mode="clip"),
+                                 px, py, tol)                     # of a -> b
         ok &= inside.all(axis=1)
     proven = None
     if hint is shared:
         proven = np.zeros((b, k), dtype=bool)
         if rest.size:
             proven[:, rest] = inside
-    return np.sqrt(length2).sum(axis=1), ok, proven
+    return length.sum(axis=1), ok, proven
 
 
 def hull_perimeter_xy(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None = None
                       ) -> tuple[np.ndarray, np.ndarray]:
-    """`convex_hull_perimeter` on coordinate planes: x, y (B, K) float, hint None, (K,) or
-    (B, K) bool -> (perimeter (B,), on_hull (B, K) bool), in the dtype of x."""
+    """`convex_hull_perimeter` on coordinate planes: x, y (B, K) float, each row about its
+    centroid (as `plane_coordinates` gives them), hint None, (K,) or (B, K) bool ->
+    (perimeter (B,), on_hull (B, K) bool), in the dtype of x."""
     b, k = x.shape
     if hint is not None and np.ndim(hint) == 2 and b and (hint == hint[:1]).all():
         hint = hint[0]                          # one hint for all (a fit's first step)
@@ -329,8 +364,9 @@ def convex_hull_perimeter(points: np.ndarray, hint: np.ndarray | None = None
         if hint.shape not in ((p.shape[1],), p.shape[:2]):
             raise ValueError(f"hint must be ({p.shape[1]},) or {p.shape[:2]} bool, got "
                              f"{hint.shape}")
-    return hull_perimeter_xy(np.ascontiguousarray(p[..., 0], dtype=dtype),
-                             np.ascontiguousarray(p[..., 1], dtype=dtype), hint)
+    q = p - p.mean(axis=1, keepdims=True)
+    return hull_perimeter_xy(np.ascontiguousarray(q[..., 0], dtype=dtype),
+                             np.ascontiguousarray(q[..., 1], dtype=dtype), hint)
 
 
 def plane_coordinates(loops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -135,7 +135,7 @@ def test_hull_perimeter_matches_scipy(kind):
                     assert {tuple(x) for x in q[ConvexHull(q).vertices]} <= kept
             per32, _ = convex_hull_perimeter(p.astype(np.float32), hint=h)
             assert per32.dtype == np.float32
-            np.testing.assert_allclose(per32, ref, rtol=2e-5, atol=1e-6)
+            np.testing.assert_allclose(per32, ref, rtol=1e-6, atol=1e-6)
 
 
 def test_hull_hint_shortcut_is_exact_on_deformed_copies():
@@ -354,6 +354,23 @@ def test_threaded_chunks_measure_as_one(monkeypatch):
     for k in hulls:
         np.testing.assert_array_equal(hulls[k], alone[k])
     assert any((h != m.programs[k].hint).any() for k, h in hulls.items())  # hints were updated
+
+
+def test_float32_girths_of_noisy_bodies_match_float64():
+    """Jittered bodies (2 mm, so that slice points come close together and chords get short)
+    measured in float32, with the template's hulls and then with each body's own, agree with
+    float64 within 5 um: a hint passes only where each corner or point it lets through moves
+    the perimeter by at most half the tolerance (1.4 um here). A bound on cross products let
+    hull vertices just outside short chords through (0.15 mm of girth lost)."""
+    t, m = _analysed(SCENES / "mannequin_female.glb")
+    rng = np.random.default_rng(11)
+    p = t.positions[m.vertices][None] * rng.uniform(0.85, 1.15, (400, 1, 3))
+    p = (p + rng.normal(0.0, 0.002, p.shape)).astype(np.float32)
+    exact = m.measure_proxies(p.astype(np.float64))
+    np.testing.assert_allclose(m.measure_proxies(p), exact, rtol=0, atol=5e-3)
+    hulls = m.hull_hints(400)
+    m.measure_proxies(p * np.float32(1.001), hulls=hulls)
+    np.testing.assert_allclose(m.measure_proxies(p, hulls=hulls), exact, rtol=0, atol=5e-3)
 
 
 def test_only_proxy_vertices_matter(makehuman_female):
