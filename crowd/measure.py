@@ -141,29 +141,40 @@ def _peel(x: np.ndarray, y: np.ndarray, alive: np.ndarray
 
 
 def _convex_corners(ex: np.ndarray, ey: np.ndarray, elength: np.ndarray, fx: np.ndarray,
-                    fy: np.ndarray, flength: np.ndarray, tol: np.ndarray) -> np.ndarray:
+                    fy: np.ndarray, flength: np.ndarray, tol: np.ndarray,
+                    skip: np.ndarray | None = None) -> np.ndarray:
     """Corners from edges e to f (same shapes; lengths given) that a hull may have: turning
     left, or so nearly straight on that cutting the corner would shorten the polygon by at
-    most tol / 2 (tol (B, 1), `_tolerance`). A corner that turns back is never one."""
-    sx, sy = ex + fx, ey + fy
-    return (ex * fy - ey * fx > tol * (elength + flength)) | (
-        elength + flength - np.sqrt(sx * sx + sy * sy) <= 0.5 * tol)
+    most tol / 2 (tol (B, 1), `_tolerance`). A corner that turns back is never one. Entries
+    where `skip` is set pass."""
+    turn = ex * fy - ey * fx
+    ok = (turn >= 0) & (ex * fx + ey * fy >= 0)                  # left, under 90 degrees
+    if skip is not None:
+        ok |= skip
+    # Most corners are done; the costlier tests only where some are not (numpy's nonzero costs
+    # as much as the tests, so they run on whole arrays).
+    if not ok.all():
+        ok |= turn > tol * (elength + flength)                    # sharper left turns
+    if not ok.all():
+        sx, sy = ex + fx, ey + fy
+        ok |= elength + flength - np.sqrt(sx * sx + sy * sy) <= 0.5 * tol
+    return ok
 
 
 def _on_the_inside(ax: np.ndarray, ay: np.ndarray, ex: np.ndarray, ey: np.ndarray,
-                   length: np.ndarray, px: np.ndarray, py: np.ndarray, tol: np.ndarray
-                   ) -> np.ndarray:
+                   length: np.ndarray, px: np.ndarray, py: np.ndarray, tol: np.ndarray,
+                   skip: np.ndarray | None = None) -> np.ndarray:
     """Points p left of edges a -> a + e (all (B, M); `length` |e|), or so little right of
-    them that the hull through p would be at most tol / 2 (tol (B, 1)) longer."""
+    them that the hull through p would be at most tol / 2 (tol (B, 1)) longer. Entries where
+    `skip` is set pass."""
     qx, qy = px - ax, py - ay
-    left = ex * qy - ey * qx >= 0
-    r, c = np.nonzero(~left)                                      # few: check them alone
-    if r.size:
-        qx, qy, ex, ey = qx[r, c], qy[r, c], ex[r, c], ey[r, c]
+    ok = ex * qy - ey * qx >= 0
+    if skip is not None:
+        ok |= skip
+    if not ok.all():
         bx, by = ex - qx, ey - qy                                 # p -> a + e
-        detour = np.sqrt(qx * qx + qy * qy) + np.sqrt(bx * bx + by * by) - length[r, c]
-        left[r, c] = detour <= 0.5 * tol[r, 0]
-    return left
+        ok |= np.sqrt(qx * qx + qy * qy) + np.sqrt(bx * bx + by * by) - length <= 0.5 * tol
+    return ok
 
 
 def _hull_from_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
@@ -197,8 +208,8 @@ def _hull_from_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
     # At a hinted point p: its edges a -> p -> b make a convex corner and keep c on their left.
     vx, vy = bx - x, by - y
     lv = np.sqrt(vx * vx + vy * vy)
-    vertex_ok = _convex_corners(ux, uy, np.sqrt(ux * ux + uy * uy), vx, vy, lv, tol) & (
-        vx * y - vy * x <= 0)
+    vertex_ok = _convex_corners(ux, uy, np.sqrt(ux * ux + uy * uy), vx, vy, lv, tol,
+                                skip=~hint) & (vx * y - vy * x <= 0)
     # ... and the edges wind once round c (all turns left with c inside also holds for a
     # pentagram): with c on their left, edges cross the ray from c along +x upwards only, so
     # the winding number is the count of edges that cross the line y = 0 upwards.
@@ -207,7 +218,7 @@ def _hull_from_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
     inside = ~hint & (ax * y - ay * x >= 0)                       # left of c -> a
     inside &= x * by - y * bx >= 0                                # left of b -> c
     inside &= _on_the_inside(ax, ay, bx - ax, by - ay, lv.take(prev, mode="clip"), x, y,
-                             tol)                                 # of a -> b (a's edge)
+                             tol, skip=hint)                      # of a -> b (a's edge)
     ok &= (hint | inside).all(axis=1)
     return np.where(hint, lv, 0.0).sum(axis=1), ok, inside, hint
 
@@ -374,7 +385,7 @@ def plane_coordinates(loops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     its centroid with its Newell normal n (the sum over the loop of p_k x p_k+1, i.e. twice its
     area vector), on axes u (towards the loop's first point) and v = n x u, so the loop runs
     counter-clockwise."""
-    q = loops - loops.mean(axis=2)[:, :, None]                    # about the centroid
+    q = loops - (np.einsum("dbk->db", loops) / loops.shape[2])[:, :, None]  # about the centroid
     q0, q1, q2 = q
 
     def cross_sum(a: np.ndarray, b: np.ndarray) -> np.ndarray:   # sum_k a_k b_k+1 - b_k a_k+1
@@ -661,9 +672,10 @@ class Measurer:
 
     def _points(self, xs: np.ndarray) -> np.ndarray:
         """(3, n, U) proxy vertices -> (3, n, P) proxy points (edge points, then cut points)."""
-        r = self.edge_r.astype(xs.dtype)
-        e = np.take(xs, self.edge_ij[:, 0], axis=2, mode="clip")      # (3, n, E)
-        e += r * (np.take(xs, self.edge_ij[:, 1], axis=2, mode="clip") - e)
+        d, n, e_count = xs.shape[0], xs.shape[1], self.edge_r.shape[0]
+        ends = np.take(xs, self.edge_ij.T.ravel(), axis=2, mode="clip")  # (3, n, 2E)
+        w = np.stack([1.0 - self.edge_r, self.edge_r]).astype(xs.dtype)
+        e = np.einsum("dnse,se->dne", ends.reshape(d, n, 2, e_count), w)  # (3, n, E)
         s = self.cut_s.astype(xs.dtype)
         c = np.take(e, self.cut_ab[:, 0], axis=2, mode="clip")
         c += s * (np.take(e, self.cut_ab[:, 1], axis=2, mode="clip") - c)
@@ -672,7 +684,8 @@ class Measurer:
     def _anchors(self, xs: np.ndarray) -> np.ndarray:
         """(3, n, U) -> (3, n, A) joint anchors: sum_m w[a, m] x[index[a, m]]."""
         w = self.anchor_weight.astype(xs.dtype)
-        return np.einsum("dnam,am->dna", xs[:, :, self.anchor_index], w)
+        a = np.take(xs, self.anchor_index.ravel(), axis=2, mode="clip")
+        return np.einsum("dnam,am->dna", a.reshape(*xs.shape[:2], *w.shape), w)
 
     @staticmethod
     def _cols(a: np.ndarray, ids: np.ndarray) -> np.ndarray:
