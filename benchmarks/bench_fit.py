@@ -7,10 +7,11 @@ is the template's scaled by the mean of their calf and thigh ratios to the templ
 their scye length the template's scaled by their back length's ratio.
 
     .venv/bin/python benchmarks/bench_fit.py [--bodies 1000] [--seed 0] [--sex female male]
+        [--repeats 3]
 
-Prints the fit time (the template's analysis, done once, is timed apart), how many bodies
-reached every key within 1 mm, and per key the max and 95th-percentile |error| over all
-bodies and over the ones reached.
+Prints the fit time, the best of --repeats fits of the same bodies (the template's analysis,
+done once, is timed apart), how many bodies reached every key within 1 mm, and per key the
+max and 95th-percentile |error| over all bodies and over the ones reached.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def targets_for(model, real: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return t
 
 
-def run(sex: str, bodies: int, seed: int) -> None:
+def run(sex: str, bodies: int, seed: int, repeats: int) -> None:
     tpl = gltf_io.load(default_template_path(sex))
     t0 = time.perf_counter()
     model = build_model(tpl)
@@ -52,17 +53,21 @@ def run(sex: str, bodies: int, seed: int) -> None:
     pick = np.random.default_rng(seed).choice(len(real["body_height"]), size=bodies,
                                               replace=False)
     targets = targets_for(model, {k: v[pick] for k, v in real.items()})
-    t0 = time.perf_counter()
-    f = fit(model, targets, best_effort=True)
-    elapsed = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):   # the same fit each time: the best is the least disturbed
+        t0 = time.perf_counter()
+        f = fit(model, targets, best_effort=True)
+        times.append(time.perf_counter() - t0)
+    elapsed = min(times)
     measured = np.concatenate([
         model.measurer.measure(deform(model, f.params[lo:lo + CHUNK], normals=False).positions)
         for lo in range(0, bodies, CHUNK)])
     err = np.abs(measured - f.target)
     ok = (err <= ACCURACY_MM).all(axis=1)
     print(f"\n{sex} mannequin, {bodies} ANSUR II {sex} subjects (seed {seed}), all 21 keys: "
-          f"fit {elapsed:.2f} s ({1000 * elapsed / bodies:.2f} ms a body; analysis once "
-          f"{analysis:.2f} s), {f.iterations} iterations; {ok.sum()} bodies "
+          f"fit {elapsed:.2f} s, best of {repeats} ({max(times):.2f} s the slowest; "
+          f"{1000 * elapsed / bodies:.2f} ms a body; analysis once {analysis:.2f} s), "
+          f"{f.iterations} iterations; {ok.sum()} bodies "
           f"({100 * ok.mean():.1f} %) within {ACCURACY_MM} mm on every key")
     print(f"{'key':<18} {'max':>9} {'p95':>9}   {'max (reached)':>13} {'p95 (reached)':>13}")
     for j, k in enumerate(KEYS):
@@ -78,9 +83,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sex", nargs="+", default=["female", "male"],
                     choices=["female", "male"])
+    ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     for sex in args.sex:
-        run(sex, args.bodies, args.seed)
+        run(sex, args.bodies, args.seed, args.repeats)
 
 
 if __name__ == "__main__":
