@@ -224,7 +224,7 @@ def _hull_from_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
 
 
 def _hull_from_shared_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
-                           ) -> tuple[np.ndarray, np.ndarray]:
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """`_hull_from_hint` for one hint (K,) bool shared by every row, on the hinted columns
     alone (a template's hull tried on its deformed copies): the same tests, without finding
     each row's neighbours, and with the tolerance of the hinted points' size (the hull's, where
