@@ -438,9 +438,9 @@ class _Analysis:
     def hull(self, c: Chain) -> tuple[float, np.ndarray]:
         """The template's tape girth (m) of a loop and its hull vertices (K,) bool, in the loop's
         order, exactly as `Measurer` computes them."""
-        x, y = plane_coordinates(np.moveaxis(c.points(self.p), 1, 0)[:, None])
+        x, y = plane_coordinates(c.points(self.p).T[:, :, None])
         per, on = hull_perimeter_xy(x, y)
-        return float(per[0]), on[0]
+        return float(per[0]), on[:, 0]
 
     def girth(self, c: Chain) -> Girth:
         _, on = self.hull(c)

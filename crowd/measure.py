@@ -24,8 +24,9 @@ slice's plane (`convex_hull_perimeter`); the plain polygon perimeter (eq. 6) is 
 Newell's normal (the loop's area-weighted normal; for a loop around a limb it is the limb's
 axis), so the plane moves and tilts with the body and needs no skeleton.
 
-Arrays are laid out coordinate-major internally ((3, N, P): one contiguous (N, P) plane per
-coordinate), which keeps every step a plain array operation over N bodies at once.
+Arrays are laid out coordinate- and point-major internally ((3, P, N): per coordinate, one
+row of N bodies per point), which keeps every step a plain array operation over N bodies at
+once, and every shift, selection or reduction over a loop's points one over whole rows.
 """
 
 from __future__ import annotations
@@ -55,6 +56,8 @@ CHUNK_POINTS = 2_000_000
 # a chunk's operations are large enough that the threads spend most of their time there
 # (10,000 bodies on two cores: 1.5-1.8x). A chunk is never split below this many bodies.
 MIN_CHUNK_BODIES = 128
+# Vertices per block when a chunk is transposed to point-major (a few hundred KB).
+TRANSPOSE_BLOCK = 64
 
 
 def _cores() -> int:
@@ -70,59 +73,75 @@ class MeasureError(CrowdError, ValueError):
 
 
 # --- convex hulls of many polygons at once -------------------------------------------------
+#
+# Polygons are laid out point-major: x, y (K, B), one row per point and one column per
+# polygon (body). Shifting a polygon's points, taking some of them, or reducing over them
+# then works on whole contiguous rows of B values, which numpy runs as single flat loops;
+# body-major rows (B, K) cost a loop per body for every sliced operation (2x in all).
 
-def _tolerance(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """(B,) HULL_ULPS ulps of each row's size, for (B, K) x, y: the distance within which a
-    point counts as on a line or as a copy."""
-    size = np.maximum(x.max(axis=1) - x.min(axis=1), y.max(axis=1) - y.min(axis=1))
-    return HULL_ULPS * np.finfo(x.dtype).eps * size
+def _tolerance(size: np.ndarray) -> np.ndarray:
+    """(B,) sizes -> (B,) HULL_ULPS ulps of each: the distance within which a point counts
+    as on a line or as a copy."""
+    return (HULL_ULPS * np.finfo(size.dtype).eps) * size
+
+
+def _sum(a: np.ndarray) -> np.ndarray:
+    """(K, B) -> (B,) column sums in a's dtype, accumulated in float64: a sum down rows adds
+    one row at a time, without the pairwise summation numpy gives a contiguous axis, and in
+    float32 a few hundred edge lengths would lose micrometres."""
+    return a.sum(axis=0, dtype=np.float64).astype(a.dtype, copy=False)
+
+
+def _extent(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(B,) the larger side of each polygon's bounding box, for (K, B) x, y."""
+    return np.maximum(x.max(axis=0) - x.min(axis=0), y.max(axis=0) - y.min(axis=0))
 
 
 def _next(a: np.ndarray) -> np.ndarray:
-    """(B, K) -> each row's entries shifted one to the left, cyclically (np.roll(a, -1, 1)
+    """(K, B) -> each polygon's next point in every row, cyclically (np.roll(a, -1, 0)
     without its Python-level overhead, which counts on small calls)."""
-    return np.concatenate((a[:, 1:], a[:, :1]), axis=1)
+    return np.concatenate((a[1:], a[:1]), axis=0)
 
 
 def _cyclic_neighbours(alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(B, K) bool -> (prev, next) (B, K) int64: the nearest alive entry before and after each
-    entry in its row, cyclically (each row has one), as flat indices into a (B, K) array (for
-    `take`, much cheaper than take_along_axis)."""
-    b, k = alive.shape
-    col = np.arange(k)
-    last = np.maximum.accumulate(np.where(alive, col, -1), axis=1)     # alive at or before
-    first = np.minimum.accumulate(np.where(alive, col, k)[:, ::-1], axis=1)[:, ::-1]
-    prev = np.concatenate([last[:, -1:], last[:, :-1]], axis=1)
-    prev = np.where(prev < 0, last[:, -1:], prev)
-    nxt = np.concatenate([first[:, 1:], first[:, :1]], axis=1)
-    nxt = np.where(nxt >= k, first[:, :1], nxt)
-    row = k * np.arange(b)[:, None]
-    return prev + row, nxt + row
+    """(K, B) bool -> (prev, next) (K, B) int64: the nearest alive entry before and after each
+    entry in its column, cyclically (each column has one), as flat indices into a (K, B)
+    array (for `take`, much cheaper than take_along_axis)."""
+    k, b = alive.shape
+    row = np.arange(k)[:, None]
+    last = np.maximum.accumulate(np.where(alive, row, -1), axis=0)     # alive at or before
+    first = np.minimum.accumulate(np.where(alive, row, k)[::-1], axis=0)[::-1]
+    prev = np.concatenate([last[-1:], last[:-1]], axis=0)
+    prev = np.where(prev < 0, last[-1:], prev)
+    nxt = np.concatenate([first[1:], first[:1]], axis=0)
+    nxt = np.where(nxt >= k, first[:1], nxt)
+    col = np.arange(b)
+    return prev * b + col, nxt * b + col
 
 
 def _peel(x: np.ndarray, y: np.ndarray, alive: np.ndarray
           ) -> tuple[np.ndarray, np.ndarray]:
-    """Convex hulls of star-shaped polygons, every row at once.
+    """Convex hulls of star-shaped polygons, every polygon at once.
 
-    x, y : (B, K) float, each row sorted counter-clockwise about a point c inside its hull
-        (at equal angles nearest first); alive (B, K) bool, the points that may be hull
+    x, y : (K, B) float, each column sorted counter-clockwise about a point c inside its hull
+        (at equal angles nearest first); alive (K, B) bool, the points that may be hull
         vertices (at least every hull vertex; all, when nothing is known).
-    Returns (perimeter (B,), alive (B, K) bool: the hull's vertices, in the rows' order).
+    Returns (perimeter (B,), alive (K, B) bool: the hull's vertices, in the columns' order).
 
     Sklansky's observation, done in parallel: in such a polygon a vertex where the boundary
     turns right lies in the triangle (c, its neighbours), so it is no hull vertex and can go,
     and so can a vertex in line between its neighbours. Each round removes all of them in
-    every row at once, and rows stop when none is left: what remains turns left everywhere,
-    winds once round c, and is the hull. A copy of its predecessor goes only if that one is
-    not going too, so that of two copies of a hull vertex one stays. A convex stretch hidden in
-    a dent loses only its end points each round, so start with `alive` as small as is known.
+    every polygon at once, and polygons stop when none is left: what remains turns left
+    everywhere, winds once round c, and is the hull. A copy of its predecessor goes only if
+    that one is not going too, so that of two copies of a hull vertex one stays. A convex
+    stretch hidden in a dent loses only its end points each round, so start with `alive` as
+    small as is known.
     """
-    b, k = x.shape
-    tol = _tolerance(x, y)[:, None]
+    tol = _tolerance(_extent(x, y))
     alive = alive.copy()
-    rows = np.arange(b)
-    while rows.size:
-        a, xs, ys, t = alive[rows], x[rows], y[rows], tol[rows]
+    cols = np.arange(x.shape[1])
+    while cols.size:
+        a, xs, ys, t = alive[:, cols], x[:, cols], y[:, cols], tol[cols]
         prev, nxt = _cyclic_neighbours(a)
         ux, uy = xs - xs.take(prev, mode="clip"), ys - ys.take(prev, mode="clip")
         vx, vy = xs.take(nxt, mode="clip") - xs, ys.take(nxt, mode="clip") - ys
@@ -133,20 +152,20 @@ def _peel(x: np.ndarray, y: np.ndarray, alive: np.ndarray
         flat = a & ~right & (turn <= bend) & (ux * vx + uy * vy >= 0)
         apart = lu > t                                # not a copy of its predecessor
         pop = right | (flat & (apart | ~(right | flat).take(prev, mode="clip")))
-        alive[rows] = a & ~pop
-        rows = rows[pop.any(axis=1)]
+        alive[:, cols] = a & ~pop
+        cols = cols[pop.any(axis=0)]
     _, nxt = _cyclic_neighbours(alive)
     dx, dy = x.take(nxt, mode="clip") - x, y.take(nxt, mode="clip") - y
-    return np.where(alive, np.sqrt(dx * dx + dy * dy), 0.0).sum(axis=1), alive
+    return _sum(np.where(alive, np.sqrt(dx * dx + dy * dy), 0.0)), alive
 
 
 def _convex_corners(ex: np.ndarray, ey: np.ndarray, elength: np.ndarray, fx: np.ndarray,
                     fy: np.ndarray, flength: np.ndarray, tol: np.ndarray,
                     skip: np.ndarray | None = None) -> np.ndarray:
-    """Corners from edges e to f (same shapes; lengths given) that a hull may have: turning
-    left, or so nearly straight on that cutting the corner would shorten the polygon by at
-    most tol / 2 (tol (B, 1), `_tolerance`). A corner that turns back is never one. Entries
-    where `skip` is set pass."""
+    """Corners from edges e to f (same shapes (M, B); lengths given) that a hull may have:
+    turning left, or so nearly straight on that cutting the corner would shorten the polygon
+    by at most tol / 2 (tol (B,), `_tolerance`). A corner that turns back is never one.
+    Entries where `skip` is set pass."""
     turn = ex * fy - ey * fx
     ok = (turn >= 0) & (ex * fx + ey * fy >= 0)                  # left, under 90 degrees
     if skip is not None:
@@ -164,8 +183,8 @@ def _convex_corners(ex: np.ndarray, ey: np.ndarray, elength: np.ndarray, fx: np.
 def _on_the_inside(ax: np.ndarray, ay: np.ndarray, ex: np.ndarray, ey: np.ndarray,
                    length: np.ndarray, px: np.ndarray, py: np.ndarray, tol: np.ndarray,
                    skip: np.ndarray | None = None) -> np.ndarray:
-    """Points p left of edges a -> a + e (all (B, M); `length` |e|), or so little right of
-    them that the hull through p would be at most tol / 2 (tol (B, 1)) longer. Entries where
+    """Points p left of edges a -> a + e (all (M, B); `length` |e|), or so little right of
+    them that the hull through p would be at most tol / 2 (tol (B,)) longer. Entries where
     `skip` is set pass."""
     qx, qy = px - ax, py - ay
     ok = ex * qy - ey * qx >= 0
@@ -179,14 +198,15 @@ def _on_the_inside(ax: np.ndarray, ay: np.ndarray, ex: np.ndarray, ey: np.ndarra
 
 def _hull_from_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Try given hull vertices as each row's hull.
+    """Try given hull vertices as each polygon's hull.
 
-    x, y : (B, K) float about the rows' centroids c (the origin), in a cyclic order round c (a
-        slice loop's, or any order a row's previous hull was found in); hint : (B, K) bool,
-        at least 3 set per row.
-    Returns (perimeter (B,), ok (B,) bool, inside (B, K) bool, hint (B, K) bool: the hint
-    less copies of their hinted predecessor (within `_tolerance`), whose zero edges would hide
-    a turn; they join the other points). A point is inside when it is no hint and lies in the
+    x, y : (K, B) float about the polygons' centroids c (the origin), each column in a cyclic
+        order round c (a slice loop's, or any order its previous hull was found in);
+        hint : (K, B) bool, at least 3 set per column.
+    Returns (perimeter (B,), ok (B,) bool, inside (K, B) bool, hint (K, B) bool: the hint
+    less copies of their hinted predecessor (within `_tolerance` of the hinted polygon's
+    perimeter / pi, the size of a circle of that perimeter), whose zero edges would hide a
+    turn; they join the other points). A point is inside when it is no hint and lies in the
     triangle (c, a, b) of c and the hinted points a, b it sits between in the cyclic order
     (or outside a -> b by so little that a hull through it would be at most tol / 2 longer):
     c is inside the hull, so such a point is not a hull vertex whatever else holds. Where ok,
@@ -195,158 +215,168 @@ def _hull_from_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
     those triangles tile Q, so Q holds every point and is the hull, of the perimeter
     returned, to within tol / 2 per corner or point let through.
     """
-    tol = _tolerance(x, y)[:, None]
     prev, nxt = _cyclic_neighbours(hint)
     ux, uy = x - x.take(prev, mode="clip"), y - y.take(prev, mode="clip")
-    copy = hint & (ux * ux + uy * uy <= tol * tol)
+    lu = np.sqrt(ux * ux + uy * uy)                   # at a hinted point: its edge from prev
+    tol = _tolerance(_sum(np.where(hint, lu, 0.0)) / np.pi)
+    copy = hint & (lu <= tol)
     if copy.any():
         hint = hint & ~copy
         prev, nxt = _cyclic_neighbours(hint)
         ux, uy = x - x.take(prev, mode="clip"), y - y.take(prev, mode="clip")
+        lu = np.sqrt(ux * ux + uy * uy)
     ax, ay = x.take(prev, mode="clip"), y.take(prev, mode="clip")
     bx, by = x.take(nxt, mode="clip"), y.take(nxt, mode="clip")
     # At a hinted point p: its edges a -> p -> b make a convex corner and keep c on their left.
     vx, vy = bx - x, by - y
     lv = np.sqrt(vx * vx + vy * vy)
-    vertex_ok = _convex_corners(ux, uy, np.sqrt(ux * ux + uy * uy), vx, vy, lv, tol,
+    vertex_ok = _convex_corners(ux, uy, lu, vx, vy, lv, tol,
                                 skip=~hint) & (vx * y - vy * x <= 0)
     # ... and the edges wind once round c (all turns left with c inside also holds for a
     # pentagram): with c on their left, edges cross the ray from c along +x upwards only, so
     # the winding number is the count of edges that cross the line y = 0 upwards.
-    winding = np.count_nonzero(hint & (y < 0) & (by >= 0), axis=1)
-    ok = np.where(hint, vertex_ok, True).all(axis=1) & (winding == 1)
+    winding = (hint & (y < 0) & (by >= 0)).sum(axis=0)
+    ok = np.where(hint, vertex_ok, True).all(axis=0) & (winding == 1)
     inside = ~hint & (ax * y - ay * x >= 0)                       # left of c -> a
     inside &= x * by - y * bx >= 0                                # left of b -> c
     inside &= _on_the_inside(ax, ay, bx - ax, by - ay, lv.take(prev, mode="clip"), x, y,
                              tol, skip=hint)                      # of a -> b (a's edge)
-    ok &= (hint | inside).all(axis=1)
-    return np.where(hint, lv, 0.0).sum(axis=1), ok, inside, hint
+    ok &= (hint | inside).all(axis=0)
+    return _sum(np.where(hint, lv, 0.0)), ok, inside, hint
 
 
 def _hull_from_shared_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """`_hull_from_hint` for one hint (K,) bool shared by every row, on the hinted columns
+    """`_hull_from_hint` for one hint (K,) bool shared by every polygon, on the hinted rows
     alone (a template's hull tried on its deformed copies): the same tests, without finding
-    each row's neighbours, and with the tolerance of the hinted points' size (the hull's, where
-    they are the hull). A hinted point that is a copy of its hinted predecessor in some row
-    leaves the hint for every row and has to be inside like the other points. Returns
-    (perimeter (B,), ok (B,) bool, inside (B, K) bool: the points proven inside as in
-    `_hull_from_hint`, or None where copies left the hint: then a row without them may still
-    pass its own check)."""
-    b, k = x.shape
+    each polygon's neighbours. A hinted point that is a copy of its hinted predecessor in some
+    polygon leaves the hint for every polygon and has to be inside like the other points.
+    Returns (perimeter (B,), ok (B,) bool, proven (K, F) bool: for the F polygons that fail,
+    in order, the points proven inside as in `_hull_from_hint`; or None where copies left the
+    hint: then a polygon without them may still pass its own check)."""
     shared = hint
     tol = None
     while True:
         hv = np.flatnonzero(hint)
-        ax, ay = x.take(hv, axis=1, mode="clip"), y.take(hv, axis=1, mode="clip")  # (B, H)
-        if tol is None:
-            tol = _tolerance(ax, ay)[:, None]
-        ex, ey = _next(ax) - ax, _next(ay) - ay                   # each edge, from its start
+        h = hv.size
+        # The hinted rows and the first two again: edge i runs from vertex i to i + 1, corner
+        # i + 1 joins edges i and i + 1, and every slice of rows is contiguous.
+        ring = np.concatenate([hv, hv[:2]])
+        ax, ay = x.take(ring, axis=0, mode="clip"), y.take(ring, axis=0, mode="clip")
+        ex, ey = ax[1:] - ax[:-1], ay[1:] - ay[:-1]                # (H + 1, B)
         length = np.sqrt(ex * ex + ey * ey)
-        copy = (length <= tol).any(axis=0)
-        if not copy.any() or hv.size - np.count_nonzero(copy) < 3:
+        perimeter = _sum(length[:h])
+        if tol is None:
+            tol = _tolerance(perimeter / np.pi)
+        short = length[:h] <= tol
+        copy = short.any(axis=1)
+        if not copy.any() or h - np.count_nonzero(copy) < 3:
             break
         hint = hint.copy()
         hint[np.roll(hv, -1)[copy]] = False
-    fx, fy, flength = _next(ex), _next(ey), _next(length)         # the edge after
-    ok = _convex_corners(ex, ey, length, fx, fy, flength, tol).all(axis=1)
-    ok &= (ex * ay - ey * ax <= 0).all(axis=1)                    # c left of every edge
-    ok &= np.count_nonzero((ay < 0) & (_next(ay) >= 0), axis=1) == 1  # once round c
-    ok &= (length > tol).all(axis=1)
+    ok = _convex_corners(ex[:h], ey[:h], length[:h], ex[1:], ey[1:], length[1:], tol).all(axis=0)
+    ok &= (ex[:h] * ay[:h] - ey[:h] * ax[:h] <= 0).all(axis=0)   # c left of every edge
+    ok &= ((ay[:h] < 0) & (ay[1:h + 1] >= 0)).sum(axis=0) == 1    # once round c
+    ok &= ~short.any(axis=0)
     rest = np.flatnonzero(~hint)
     if rest.size:
         # The edge each other point sits after (points before the first vertex: the last).
-        edge = (np.searchsorted(hv, rest) - 1) % hv.size
-        px, py = x.take(rest, axis=1, mode="clip"), y.take(rest, axis=1, mode="clip")
-        ax, ay, ex, ey = (v.take(edge, axis=1, mode="clip") for v in (ax, ay, ex, ey))
+        edge = (np.searchsorted(hv, rest) - 1) % h
+        px, py = x.take(rest, axis=0, mode="clip"), y.take(rest, axis=0, mode="clip")
+        ax, ay, ex, ey, length = (v.take(edge, axis=0, mode="clip")
+                                  for v in (ax, ay, ex, ey, length))
         cross = ax * py - ay * px
         inside = cross >= 0                                       # left of c -> a
         inside &= px * ey - py * ex >= cross                      # left of b = a + e -> c
-        inside &= _on_the_inside(ax, ay, ex, ey, length.take(edge, axis=1, mode="clip"),
-                                 px, py, tol)                     # of a -> b
-        ok &= inside.all(axis=1)
+        inside &= _on_the_inside(ax, ay, ex, ey, length, px, py, tol)  # of a -> b
+        ok &= inside.all(axis=0)
     proven = None
     if hint is shared:
-        proven = np.zeros((b, k), dtype=bool)
+        proven = np.zeros((x.shape[0], x.shape[1] - np.count_nonzero(ok)), dtype=bool)
         if rest.size:
-            proven[:, rest] = inside
-    return length.sum(axis=1), ok, proven
+            proven[rest] = inside[:, ~ok]
+    return perimeter, ok, proven
 
 
 def hull_perimeter_xy(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None = None
                       ) -> tuple[np.ndarray, np.ndarray]:
-    """`convex_hull_perimeter` on coordinate planes: x, y (B, K) float, each row about its
-    centroid (as `plane_coordinates` gives them), hint None, (K,) or (B, K) bool ->
-    (perimeter (B,), on_hull (B, K) bool), in the dtype of x."""
-    b, k = x.shape
-    if hint is not None and np.ndim(hint) == 2 and b and (hint == hint[:1]).all():
-        hint = hint[0]                          # one hint for all (a fit's first step)
+    """`convex_hull_perimeter` on coordinate planes, point-major: x, y (K, B) float, each
+    column about its centroid (as `plane_coordinates` gives them), hint None, (K,) or (K, B)
+    bool -> (perimeter (B,), on_hull (K, B) bool), in the dtype of x."""
+    k, b = x.shape
+    if hint is not None and np.ndim(hint) == 2 and b and (hint == hint[:, :1]).all():
+        hint = hint[:, 0]                       # one hint for all (a fit's first step)
     if hint is not None and np.ndim(hint) == 1 and np.count_nonzero(hint) >= 3:
         hint = np.asarray(hint, dtype=bool)
-        per, ok, inside = _hull_from_shared_hint(x, y, hint)
+        per, ok, proven = _hull_from_shared_hint(x, y, hint)
         perimeter = np.zeros(b, dtype=x.dtype)
-        on_hull = np.zeros((b, k), dtype=bool)
-        perimeter[ok], on_hull[ok] = per[ok], hint
-        rows = np.nonzero(~ok)[0]
-        if rows.size and inside is None:
-            perimeter[rows], on_hull[rows] = _hull_rows(x[rows], y[rows],
-                                                        np.broadcast_to(hint, (rows.size, k)))
-        elif rows.size:
-            # The rows it fails are sorted and peeled from the points it did not prove inside:
-            # first one of them, whose hull is then the shared hint of the others (copies of
-            # one body nudged apart, as in a Jacobian, mostly share it), then the others.
-            perimeter[rows[:1]], on_hull[rows[:1]] = _sort_and_peel(x[rows[:1]], y[rows[:1]],
-                                                                    ~inside[rows[:1]])
-            rest, start = rows[1:], ~inside[rows[1:]]
-            if rest.size and np.count_nonzero(on_hull[rows[0]]) >= 3:
-                near = on_hull[rows[0]]
-                per, ok, _ = _hull_from_shared_hint(x[rest], y[rest], near)
-                perimeter[rest[ok]], on_hull[rest[ok]] = per[ok], near
-                rest, start = rest[~ok], start[~ok]
+        on_hull = np.zeros((k, b), dtype=bool)
+        perimeter[ok], on_hull[:, ok] = per[ok], hint[:, None]
+        cols = np.nonzero(~ok)[0]
+        if cols.size and proven is None:
+            perimeter[cols], on_hull[:, cols] = _hull_columns(
+                x[:, cols], y[:, cols], np.broadcast_to(hint[:, None], (k, cols.size)))
+        elif cols.size:
+            # The polygons it fails are sorted and peeled from the points it did not prove
+            # inside: first one of them, whose hull is then the shared hint of the others
+            # (copies of one body nudged apart, as in a Jacobian, mostly share it), then the
+            # others.
+            first = cols[:1]
+            perimeter[first], on_hull[:, first] = _sort_and_peel(x[:, first], y[:, first],
+                                                                 ~proven[:, :1])
+            rest, start = cols[1:], ~proven[:, 1:]
+            if rest.size and np.count_nonzero(on_hull[:, first]) >= 3:
+                near = on_hull[:, first[0]]
+                per, ok, _ = _hull_from_shared_hint(x[:, rest], y[:, rest], near)
+                perimeter[rest[ok]], on_hull[:, rest[ok]] = per[ok], near[:, None]
+                rest, start = rest[~ok], start[:, ~ok]
             if rest.size:
-                perimeter[rest], on_hull[rest] = _sort_and_peel(x[rest], y[rest], start)
+                perimeter[rest], on_hull[:, rest] = _sort_and_peel(x[:, rest], y[:, rest],
+                                                                   start)
         return perimeter, on_hull
-    return _hull_rows(x, y, hint)
+    return _hull_columns(x, y, hint)
 
 
-def _hull_rows(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """`hull_perimeter_xy` with a hint per row (or none): each row's hint checked on its own,
-    the rows it fails sorted and peeled."""
-    b, k = x.shape
+def _hull_columns(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """`hull_perimeter_xy` with a hint per polygon (or none): each polygon's hint checked on
+    its own, the polygons it fails sorted and peeled."""
+    k, b = x.shape
     perimeter = np.zeros(b, dtype=x.dtype)
-    on_hull = np.zeros((b, k), dtype=bool)
+    on_hull = np.zeros((k, b), dtype=bool)
     todo = np.ones(b, dtype=bool)
-    start = np.ones((b, k), dtype=bool)          # points that may be hull vertices
+    start = np.ones((k, b), dtype=bool)          # points that may be hull vertices
     if hint is not None:
-        hint = np.broadcast_to(np.asarray(hint, dtype=bool), (b, k))
-        hinted = np.count_nonzero(hint, axis=1) >= 3
+        hint = np.broadcast_to(np.asarray(hint, dtype=bool), (k, b))
+        hinted = np.count_nonzero(hint, axis=0) >= 3
         if hinted.any():
-            per, ok, inside, used = _hull_from_hint(x[hinted], y[hinted], hint[hinted])
-            rows = np.nonzero(hinted)[0]
-            perimeter[rows[ok]] = per[ok]
-            on_hull[rows[ok]] = used[ok]
-            todo[rows[ok]] = False
-            start[rows] = ~inside
+            per, ok, inside, used = _hull_from_hint(x[:, hinted], y[:, hinted],
+                                                    hint[:, hinted])
+            cols = np.nonzero(hinted)[0]
+            perimeter[cols[ok]] = per[ok]
+            on_hull[:, cols[ok]] = used[:, ok]
+            todo[cols[ok]] = False
+            start[:, cols] = ~inside
     if todo.any():
-        perimeter[todo], on_hull[todo] = _sort_and_peel(x[todo], y[todo], start[todo])
+        perimeter[todo], on_hull[:, todo] = _sort_and_peel(x[:, todo], y[:, todo],
+                                                           start[:, todo])
     return perimeter, on_hull
 
 
 def _sort_and_peel(x: np.ndarray, y: np.ndarray, start: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Hulls of rows of points in any order: x, y (B, K), start (B, K) bool the points that
-    may be hull vertices. Returns (perimeter (B,), on_hull (B, K) bool)."""
+    """Hulls of polygons' points in any order: x, y (K, B), start (K, B) bool the points that
+    may be hull vertices. Returns (perimeter (B,), on_hull (K, B) bool)."""
     # In float64 whatever the input: one rounding that flips a near-straight turn in a thin
     # slice would cost more than the bit.
     sx, sy = x.astype(np.float64), y.astype(np.float64)
-    dx, dy = sx - sx.mean(axis=1, keepdims=True), sy - sy.mean(axis=1, keepdims=True)
+    dx, dy = sx - sx.mean(axis=0), sy - sy.mean(axis=0)
     # By angle about the centroid; at equal angles nearest first.
-    order = np.lexsort((dx * dx + dy * dy, np.arctan2(dy, dx)), axis=-1)
-    ox, oy = np.take_along_axis(sx, order, axis=1), np.take_along_axis(sy, order, axis=1)
-    per, alive = _peel(ox, oy, np.take_along_axis(start, order, axis=1))
+    order = np.lexsort((dx * dx + dy * dy, np.arctan2(dy, dx)), axis=0)
+    ox, oy = np.take_along_axis(sx, order, axis=0), np.take_along_axis(sy, order, axis=0)
+    per, alive = _peel(ox, oy, np.take_along_axis(start, order, axis=0))
     on_hull = np.zeros(alive.shape, dtype=bool)
-    np.put_along_axis(on_hull, order, alive, axis=1)
+    np.put_along_axis(on_hull, order, alive, axis=0)
     return per.astype(x.dtype), on_hull
 
 
@@ -375,33 +405,34 @@ def convex_hull_perimeter(points: np.ndarray, hint: np.ndarray | None = None
         if hint.shape not in ((p.shape[1],), p.shape[:2]):
             raise ValueError(f"hint must be ({p.shape[1]},) or {p.shape[:2]} bool, got "
                              f"{hint.shape}")
+        hint = hint.T
     q = p - p.mean(axis=1, keepdims=True)
-    return hull_perimeter_xy(np.ascontiguousarray(q[..., 0], dtype=dtype),
-                             np.ascontiguousarray(q[..., 1], dtype=dtype), hint)
+    per, on_hull = hull_perimeter_xy(np.ascontiguousarray(q[..., 0].T, dtype=dtype),
+                                     np.ascontiguousarray(q[..., 1].T, dtype=dtype), hint)
+    return per, on_hull.T
 
 
 def plane_coordinates(loops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(3, B, K) closed loops, coordinate-major -> x, y (B, K): each loop in the plane through
-    its centroid with its Newell normal n (the sum over the loop of p_k x p_k+1, i.e. twice its
-    area vector), on axes u (towards the loop's first point) and v = n x u, so the loop runs
-    counter-clockwise."""
-    q = loops - (np.einsum("dbk->db", loops) / loops.shape[2])[:, :, None]  # about the centroid
+    """(3, K, B) closed loops, coordinate- and point-major -> x, y (K, B): each loop in the
+    plane through its centroid with its Newell normal n (the sum over the loop of
+    p_k x p_k+1, i.e. twice its area vector), on axes u (towards the loop's first point) and
+    v = n x u, so the loop runs counter-clockwise."""
+    q = loops - (np.einsum("dkb->db", loops) / loops.shape[1])[:, None]  # about the centroid
     q0, q1, q2 = q
 
     def cross_sum(a: np.ndarray, b: np.ndarray) -> np.ndarray:   # sum_k a_k b_k+1 - b_k a_k+1
-        return (np.einsum("bk,bk->b", a[:, :-1], b[:, 1:]) - np.einsum("bk,bk->b", b[:, :-1],
-                                                                        a[:, 1:])
-                + a[:, -1] * b[:, 0] - b[:, -1] * a[:, 0])
+        return (np.einsum("kb,kb->b", a[:-1], b[1:]) - np.einsum("kb,kb->b", b[:-1], a[1:])
+                + a[-1] * b[0] - b[-1] * a[0])
 
     n = np.stack([cross_sum(q1, q2), cross_sum(q2, q0), cross_sum(q0, q1)])
     n /= np.maximum(np.sqrt((n * n).sum(axis=0)), np.finfo(n.dtype).tiny)
-    u = np.stack([q0[:, 0], q1[:, 0], q2[:, 0]])
+    u = q[:, 0].copy()
     u -= (u * n).sum(axis=0) * n
     u /= np.maximum(np.sqrt((u * u).sum(axis=0)), np.finfo(u.dtype).tiny)
     v = np.stack([n[1] * u[2] - n[2] * u[1], n[2] * u[0] - n[0] * u[2],
                   n[0] * u[1] - n[1] * u[0]])                      # n x u
-    # One einsum pass per axis: 6x faster than its three products and two sums.
-    return np.einsum("dbk,db->bk", q, u), np.einsum("dbk,db->bk", q, v)
+    # One einsum pass per axis: faster than its three products and two sums.
+    return np.einsum("dkb,db->kb", q, u), np.einsum("dkb,db->kb", q, v)
 
 
 def loop_girth(loops: np.ndarray, hint: np.ndarray | None = None, girth: str = "hull"
@@ -417,18 +448,29 @@ def loop_girth(loops: np.ndarray, hint: np.ndarray | None = None, girth: str = "
     if p.ndim != 3 or p.shape[2] != 3 or p.shape[1] < 3:
         raise ValueError(f"loops must be (B, K, 3) with K >= 3, got {p.shape}")
     dtype = np.float32 if p.dtype == np.float32 else np.float64
-    return _loop_girth(np.ascontiguousarray(np.moveaxis(p, 2, 0), dtype=dtype), hint, girth)
+    return _loop_girth(np.ascontiguousarray(np.transpose(p, (2, 1, 0)), dtype=dtype), hint,
+                       girth)
 
 
 def _loop_girth(q: np.ndarray, hint: np.ndarray | None, girth: str) -> np.ndarray:
-    """`loop_girth` on coordinate-major loops (3, B, K)."""
+    """`loop_girth` on coordinate- and point-major loops (3, K, B)."""
     x, y = plane_coordinates(q)
     if girth == "hull":
         return hull_perimeter_xy(x, y, hint)[0]
     if girth != "polygon":
         raise MeasureError(f"girth must be one of {GIRTH_MODES}, got {girth!r}")
     dx, dy = _next(x) - x, _next(y) - y
-    return np.sqrt(dx * dx + dy * dy).sum(axis=1)
+    return _sum(np.sqrt(dx * dx + dy * dy))
+
+
+def _point_major(x: np.ndarray, dtype) -> np.ndarray:
+    """(n, U, 3) -> (3, U, n) contiguous in dtype, copied in blocks of vertices: a plain
+    transposing copy strides through the whole input for every output row (2x slower)."""
+    n, u, _ = x.shape
+    out = np.zeros((3, u, n), dtype=dtype)
+    for lo in range(0, u, TRANSPOSE_BLOCK):
+        out[:, lo:lo + TRANSPOSE_BLOCK] = x[:, lo:lo + TRANSPOSE_BLOCK].transpose(2, 1, 0)
+    return out
 
 
 # --- the landmarks' measuring programs ---------------------------------------------------
@@ -653,10 +695,9 @@ class Measurer:
 
         def chunk(lo: int) -> None:
             # Each chunk writes its own rows of `out` and of the hints, nothing shared.
-            xs = np.ascontiguousarray(np.moveaxis(x[lo:lo + step], 2, 0), dtype=dtype)
             out[lo:lo + step] = self._measure_chunk(
-                xs, girth, {} if hulls is None else {k: h[lo:lo + step]
-                                                     for k, h in hulls.items()})
+                _point_major(x[lo:lo + step], dtype), girth,
+                {} if hulls is None else {k: h[lo:lo + step] for k, h in hulls.items()})
 
         starts = range(0, n, step)
         if workers > 1 and len(starts) > 1:
@@ -668,46 +709,52 @@ class Measurer:
                 chunk(lo)
         return out
 
-    # -- evaluation on one chunk, coordinate-major (3, n, ...) --------------------------------
+    # -- evaluation on one chunk, coordinate- and point-major (3, ..., n) --------------------
 
     def _points(self, xs: np.ndarray) -> np.ndarray:
-        """(3, n, U) proxy vertices -> (3, n, P) proxy points (edge points, then cut points)."""
-        d, n, e_count = xs.shape[0], xs.shape[1], self.edge_r.shape[0]
-        ends = np.take(xs, self.edge_ij.T.ravel(), axis=2, mode="clip")  # (3, n, 2E)
-        w = np.stack([1.0 - self.edge_r, self.edge_r]).astype(xs.dtype)
-        e = np.einsum("dnse,se->dne", ends.reshape(d, n, 2, e_count), w)  # (3, n, E)
-        s = self.cut_s.astype(xs.dtype)
-        c = np.take(e, self.cut_ab[:, 0], axis=2, mode="clip")
-        c += s * (np.take(e, self.cut_ab[:, 1], axis=2, mode="clip") - c)
-        return np.concatenate([e, c], axis=2)
+        """(3, U, n) proxy vertices -> (3, P, n) proxy points (edge points, then cut points)."""
+        e_count = self.edge_r.shape[0]
+        pts = np.zeros((3, e_count + self.cut_s.shape[0], xs.shape[2]), dtype=xs.dtype)
+        ends = np.take(xs, self.edge_ij.T.ravel(), axis=1, mode="clip")  # (3, 2E, n)
+        a, e = ends[:, :e_count], pts[:, :e_count]
+        np.subtract(ends[:, e_count:], a, out=e)
+        e *= self.edge_r.astype(xs.dtype)[:, None]
+        e += a
+        c = np.take(e, self.cut_ab[:, 0], axis=1, mode="clip")
+        c += self.cut_s.astype(xs.dtype)[:, None] * (np.take(e, self.cut_ab[:, 1], axis=1,
+                                                             mode="clip") - c)
+        pts[:, e_count:] = c
+        return pts
 
     def _anchors(self, xs: np.ndarray) -> np.ndarray:
-        """(3, n, U) -> (3, n, A) joint anchors: sum_m w[a, m] x[index[a, m]]."""
-        w = self.anchor_weight.astype(xs.dtype)
-        a = np.take(xs, self.anchor_index.ravel(), axis=2, mode="clip")
-        return np.einsum("dnam,am->dna", a.reshape(*xs.shape[:2], *w.shape), w)
+        """(3, U, n) -> (3, A, n) joint anchors: sum_m w[a, m] x[index[a, m]], accumulated in
+        float64 (summed across rows; see `_sum`)."""
+        w = self.anchor_weight
+        a = np.take(xs, self.anchor_index.ravel(), axis=1, mode="clip")
+        return np.einsum("damn,am->dan", a.reshape(3, *w.shape, xs.shape[2]), w,
+                         dtype=np.float64, casting="same_kind").astype(xs.dtype, copy=False)
 
     @staticmethod
-    def _cols(a: np.ndarray, ids: np.ndarray) -> np.ndarray:
-        """a[..., ids]: a view when ids are consecutive (a slice loop's points are), else a
+    def _rows(a: np.ndarray, ids: np.ndarray) -> np.ndarray:
+        """a[..., ids, :]: a view when ids are consecutive (a slice loop's points are), else a
         copy."""
         if ids.size and ids[-1] - ids[0] == ids.size - 1 and (ids[1:] - ids[:-1] == 1).all():
-            return a[..., ids[0]:ids[-1] + 1]
-        return np.take(a, ids, axis=-1, mode="clip")
+            return a[..., ids[0]:ids[-1] + 1, :]
+        return np.take(a, ids, axis=-2, mode="clip")
 
     def _measure_chunk(self, xs: np.ndarray, girth: str, hulls: dict[int, np.ndarray]
                        ) -> np.ndarray:
         pts = self._points(xs)
         anc = self._anchors(xs)
-        up = anc[:, :, self.anchor("head")] - 0.5 * (anc[:, :, self.anchor("foot_l")]
-                                                     + anc[:, :, self.anchor("foot_r")])
+        up = anc[:, self.anchor("head")] - 0.5 * (anc[:, self.anchor("foot_l")]
+                                                  + anc[:, self.anchor("foot_r")])
         up /= np.sqrt((up * up).sum(axis=0))
-        lat = (anc[:, :, self.anchor("thigh_l")] - anc[:, :, self.anchor("thigh_r")]
-               + anc[:, :, self.anchor("upper_arm_l")] - anc[:, :, self.anchor("upper_arm_r")])
+        lat = (anc[:, self.anchor("thigh_l")] - anc[:, self.anchor("thigh_r")]
+               + anc[:, self.anchor("upper_arm_l")] - anc[:, self.anchor("upper_arm_r")])
         lat -= (lat * up).sum(axis=0) * up
         left = lat / np.sqrt((lat * lat).sum(axis=0))                 # (3, n)
-        height = np.einsum("dnp,dn->np", pts, up)                     # (n, P) along up
-        out = np.zeros((xs.shape[1], len(self.programs)))
+        height = np.einsum("dpn,dn->pn", pts, up)                     # (P, n) along up
+        out = np.zeros((xs.shape[2], len(self.programs)))
         for k, prog in enumerate(self.programs):
             out[:, k] = self._run(prog, pts, anc, height, up, left, girth, hulls.get(k))
         return out * MM_PER_M
@@ -715,36 +762,39 @@ class Measurer:
     def _level(self, lv: Level, anc: np.ndarray, height: np.ndarray,
                up: np.ndarray) -> np.ndarray:
         if lv.reduce == "anchor":
-            return (anc[:, :, lv.anchor] * up).sum(axis=0)
-        h = self._cols(height, lv.points)
-        return {"max": h.max, "min": h.min, "mean": h.mean}[lv.reduce](axis=1)
+            return (anc[:, lv.anchor] * up).sum(axis=0)
+        h = self._rows(height, lv.points)
+        if lv.reduce == "mean":
+            return _sum(h) / h.shape[0]
+        return {"max": h.max, "min": h.min}[lv.reduce](axis=0)
 
     def _run(self, prog: Program, pts: np.ndarray, anc: np.ndarray, height: np.ndarray,
              up: np.ndarray, left: np.ndarray, girth: str, hull: np.ndarray | None
              ) -> np.ndarray:
         if isinstance(prog, Girth):
             if hull is None or girth != "hull":
-                return _loop_girth(self._cols(pts, prog.points), prog.hint, girth)
-            per, hull[...] = hull_perimeter_xy(*plane_coordinates(self._cols(pts, prog.points)),
-                                               hull)
+                return _loop_girth(self._rows(pts, prog.points), prog.hint, girth)
+            x, y = plane_coordinates(self._rows(pts, prog.points))
+            per, on_hull = hull_perimeter_xy(x, y, np.ascontiguousarray(hull.T))
+            hull[...] = on_hull.T
             return per
         if isinstance(prog, Curve):
-            d = np.diff(self._cols(pts, prog.points), axis=2)
-            seg = np.sqrt((d * d).sum(axis=0))                         # (n, K - 1)
+            d = np.diff(self._rows(pts, prog.points), axis=1)
+            seg = np.sqrt((d * d).sum(axis=0))                         # (K - 1, n)
             if prog.part == "whole":
-                return seg.sum(axis=1)
-            low = np.argmin(self._cols(height, prog.points), axis=1)  # (n,) crotch point
-            before = np.arange(seg.shape[1])[None] < low[:, None]
-            return np.where(before == (prog.part == "to_lowest"), seg, 0.0).sum(axis=1)
+                return _sum(seg)
+            low = np.argmin(self._rows(height, prog.points), axis=0)  # (n,) crotch point
+            before = np.arange(seg.shape[0])[:, None] < low
+            return _sum(np.where(before == (prog.part == "to_lowest"), seg, 0.0))
         if isinstance(prog, Height):
             return (self._level(prog.top, anc, height, up)
                     - self._level(prog.bottom, anc, height, up))
         if isinstance(prog, Distance):
-            d = anc[:, :, prog.a] - anc[:, :, prog.b]
+            d = anc[:, prog.a] - anc[:, prog.b]
             return np.sqrt((d * d).sum(axis=0))
         if isinstance(prog, Sum):
             return sum(self._run(p, pts, anc, height, up, left, girth, None) for p in prog.parts)
         if isinstance(prog, Breadth):
-            s = np.einsum("dnk,dn->nk", self._cols(pts, prog.points), left)
-            return s.max(axis=1) - s.min(axis=1)
+            s = np.einsum("dkn,dn->kn", self._rows(pts, prog.points), left)
+            return s.max(axis=0) - s.min(axis=0)
         raise TypeError(f"unknown measuring program {type(prog).__name__}")

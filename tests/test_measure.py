@@ -195,10 +195,10 @@ def test_per_body_hulls_change_nothing_but_time(makehuman_female):
     moved = bodies * [1.01, 1.0, 0.98]
     np.testing.assert_allclose(m.measure_proxies(moved, hulls=hulls), m.measure_proxies(moved),
                                rtol=1e-14)
-    pts = m._points(np.ascontiguousarray(np.moveaxis(moved, 2, 0)))
+    pts = m._points(np.ascontiguousarray(np.transpose(moved, (2, 1, 0))))
     for k, h in hulls.items():   # each body's hint now holds its hull's vertices
-        x, y = plane_coordinates(pts[:, :, m.programs[k].points])
-        for q, flags in zip(np.stack([x, y], -1), h, strict=True):
+        x, y = plane_coordinates(pts[:, m.programs[k].points])
+        for q, flags in zip(np.stack([x.T, y.T], -1), h, strict=True):
             assert _scipy_perimeter(q[flags]) == pytest.approx(_scipy_perimeter(q), rel=1e-12)
     with pytest.raises(MeasureError, match="hull hints"):
         m.measure_proxies(bodies, hulls={0: np.ones((4, 3), bool)})
