@@ -56,8 +56,9 @@ CHUNK_POINTS = 2_000_000
 # a chunk's operations are large enough that the threads spend most of their time there
 # (10,000 bodies on two cores: 1.5-1.8x). A chunk is never split below this many bodies.
 MIN_CHUNK_BODIES = 128
-# Vertices per block when a chunk is transposed to point-major (a few hundred KB).
-TRANSPOSE_BLOCK = 64
+# Rows x bodies per block where a chunk is gathered in blocks (3 coordinates x 128 KB:
+# well inside the 2 MB L2 with its inputs).
+BLOCK_ELEMENTS = 32_768
 
 
 def _cores() -> int:
@@ -468,8 +469,9 @@ def _point_major(x: np.ndarray, dtype) -> np.ndarray:
     transposing copy strides through the whole input for every output row (2x slower)."""
     n, u, _ = x.shape
     out = np.zeros((3, u, n), dtype=dtype)
-    for lo in range(0, u, TRANSPOSE_BLOCK):
-        out[:, lo:lo + TRANSPOSE_BLOCK] = x[:, lo:lo + TRANSPOSE_BLOCK].transpose(2, 1, 0)
+    step = max(8, BLOCK_ELEMENTS // n)
+    for lo in range(0, u, step):
+        out[:, lo:lo + step] = x[:, lo:lo + step].transpose(2, 1, 0)
     return out
 
 
@@ -713,15 +715,24 @@ class Measurer:
 
     def _points(self, xs: np.ndarray) -> np.ndarray:
         """(3, U, n) proxy vertices -> (3, P, n) proxy points (edge points, then cut points)."""
-        e_count = self.edge_r.shape[0]
-        pts = np.zeros((3, e_count + self.cut_s.shape[0], xs.shape[2]), dtype=xs.dtype)
-        ends = np.take(xs, self.edge_ij.T.ravel(), axis=1, mode="clip")  # (3, 2E, n)
-        a, e = ends[:, :e_count], pts[:, :e_count]
-        np.subtract(ends[:, e_count:], a, out=e)
-        e *= self.edge_r.astype(xs.dtype)[:, None]
-        e += a
-        c = np.take(e, self.cut_ab[:, 0], axis=1, mode="clip")
-        c += self.cut_s.astype(xs.dtype)[:, None] * (np.take(e, self.cut_ab[:, 1], axis=1,
+        e_count, n = self.edge_r.shape[0], xs.shape[2]
+        pts = np.zeros((3, e_count + self.cut_s.shape[0], n), dtype=xs.dtype)
+        r = self.edge_r.astype(xs.dtype)[:, None]
+        i, j = self.edge_ij[:, 0], self.edge_ij[:, 1]
+        # In blocks of edges whose ends stay in cache between gathering and interpolating:
+        # whole, the ends are 20 MB of memory traffic for 542 bodies (blocks: 2x faster).
+        step = max(8, BLOCK_ELEMENTS // n)
+        for lo in range(0, e_count, step):
+            hi = min(lo + step, e_count)
+            a = np.take(xs, i[lo:hi], axis=1, mode="clip")
+            e = pts[:, lo:hi]
+            np.subtract(np.take(xs, j[lo:hi], axis=1, mode="clip"), a, out=e)
+            e *= r[lo:hi]
+            e += a
+        # Cut points between edge points, taken from the whole array (a take from the view of
+        # its edge points would copy that first).
+        c = np.take(pts, self.cut_ab[:, 0], axis=1, mode="clip")
+        c += self.cut_s.astype(xs.dtype)[:, None] * (np.take(pts, self.cut_ab[:, 1], axis=1,
                                                              mode="clip") - c)
         pts[:, e_count:] = c
         return pts
