@@ -56,6 +56,8 @@ CHUNK_POINTS = 2_000_000
 # a chunk's operations are large enough that the threads spend most of their time there
 # (10,000 bodies on two cores: 1.5-1.8x). A chunk is never split below this many bodies.
 MIN_CHUNK_BODIES = 128
+# A hull pattern that this many bodies share is checked once for all of them.
+SHARED_HINT_BODIES = 16
 # Rows x bodies per block where a chunk is gathered in blocks (3 coordinates x 128 KB:
 # well inside the 2 MB L2 with its inputs).
 BLOCK_ELEMENTS = 32_768
@@ -305,37 +307,68 @@ def hull_perimeter_xy(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None = No
     column about its centroid (as `plane_coordinates` gives them), hint None, (K,) or (K, B)
     bool -> (perimeter (B,), on_hull (K, B) bool), in the dtype of x."""
     k, b = x.shape
-    if hint is not None and np.ndim(hint) == 2 and b and (hint == hint[:, :1]).all():
-        hint = hint[:, 0]                       # one hint for all (a fit's first step)
-    if hint is not None and np.ndim(hint) == 1 and np.count_nonzero(hint) >= 3:
-        hint = np.asarray(hint, dtype=bool)
-        per, ok, proven = _hull_from_shared_hint(x, y, hint)
-        perimeter = np.zeros(b, dtype=x.dtype)
-        on_hull = np.zeros((k, b), dtype=bool)
-        perimeter[ok], on_hull[:, ok] = per[ok], hint[:, None]
-        cols = np.nonzero(~ok)[0]
-        if cols.size and proven is None:
-            perimeter[cols], on_hull[:, cols] = _hull_columns(
-                x[:, cols], y[:, cols], np.broadcast_to(hint[:, None], (k, cols.size)))
-        elif cols.size:
-            # The polygons it fails are sorted and peeled from the points it did not prove
-            # inside: first one of them, whose hull is then the shared hint of the others
-            # (copies of one body nudged apart, as in a Jacobian, mostly share it), then the
-            # others.
-            first = cols[:1]
-            perimeter[first], on_hull[:, first] = _sort_and_peel(x[:, first], y[:, first],
-                                                                 ~proven[:, :1])
-            rest, start = cols[1:], ~proven[:, 1:]
-            if rest.size and np.count_nonzero(on_hull[:, first]) >= 3:
-                near = on_hull[:, first[0]]
-                per, ok, _ = _hull_from_shared_hint(x[:, rest], y[:, rest], near)
-                perimeter[rest[ok]], on_hull[:, rest[ok]] = per[ok], near[:, None]
-                rest, start = rest[~ok], start[:, ~ok]
-            if rest.size:
-                perimeter[rest], on_hull[:, rest] = _sort_and_peel(x[:, rest], y[:, rest],
-                                                                   start)
-        return perimeter, on_hull
-    return _hull_columns(x, y, hint)
+    if hint is None or not b:
+        return _hull_columns(x, y, hint)
+    hint = np.asarray(hint, dtype=bool)
+    if hint.ndim == 1:
+        if np.count_nonzero(hint) < 3:
+            return _hull_columns(x, y, None)
+        return _hull_shared(x, y, hint)
+    if (hint == hint[:, :1]).all():
+        return _hull_shared(x, y, hint[:, 0]) if np.count_nonzero(hint[:, 0]) >= 3 else \
+            _hull_columns(x, y, None)
+    # Per-body hints are mostly a few patterns (a fit's bodies keep the template's hull on
+    # most girths, and nudged copies of one body share theirs): each pattern that enough
+    # bodies share is checked as one shared hint, the other bodies each on their own. Bodies
+    # are grouped by a random weighting of their hints (np.unique on columns costs 10x more);
+    # two patterns that collided would only cost time, the result never depends on a hint.
+    key = np.random.default_rng(k).random(k) @ hint
+    _, group, counts = np.unique(key, return_inverse=True, return_counts=True)
+    perimeter = np.zeros(b, dtype=x.dtype)
+    on_hull = np.zeros((k, b), dtype=bool)
+    alone = np.ones(b, dtype=bool)
+    for g in np.flatnonzero(counts >= SHARED_HINT_BODIES):
+        cols = np.flatnonzero(group == g)
+        if np.count_nonzero(hint[:, cols[0]]) >= 3:
+            perimeter[cols], on_hull[:, cols] = _hull_shared(x[:, cols], y[:, cols],
+                                                             hint[:, cols[0]])
+            alone[cols] = False
+    if alone.all():
+        return _hull_columns(x, y, hint)
+    if alone.any():
+        perimeter[alone], on_hull[:, alone] = _hull_columns(x[:, alone], y[:, alone],
+                                                            hint[:, alone])
+    return perimeter, on_hull
+
+
+def _hull_shared(x: np.ndarray, y: np.ndarray, hint: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """`hull_perimeter_xy` with one hint (K,) bool (at least 3 set) for every polygon."""
+    k, b = x.shape
+    per, ok, proven = _hull_from_shared_hint(x, y, hint)
+    perimeter = np.zeros(b, dtype=x.dtype)
+    on_hull = np.zeros((k, b), dtype=bool)
+    perimeter[ok], on_hull[:, ok] = per[ok], hint[:, None]
+    cols = np.nonzero(~ok)[0]
+    if cols.size and proven is None:
+        perimeter[cols], on_hull[:, cols] = _hull_columns(
+            x[:, cols], y[:, cols], np.broadcast_to(hint[:, None], (k, cols.size)))
+    elif cols.size:
+        # The polygons it fails are sorted and peeled from the points it did not prove inside:
+        # first one of them, whose hull is then the shared hint of the others (copies of one
+        # body nudged apart, as in a Jacobian, mostly share it), then the others.
+        first = cols[:1]
+        perimeter[first], on_hull[:, first] = _sort_and_peel(x[:, first], y[:, first],
+                                                             ~proven[:, :1])
+        rest, start = cols[1:], ~proven[:, 1:]
+        if rest.size and np.count_nonzero(on_hull[:, first]) >= 3:
+            near = on_hull[:, first[0]]
+            per, ok, _ = _hull_from_shared_hint(x[:, rest], y[:, rest], near)
+            perimeter[rest[ok]], on_hull[:, rest[ok]] = per[ok], near[:, None]
+            rest, start = rest[~ok], start[:, ~ok]
+        if rest.size:
+            perimeter[rest], on_hull[:, rest] = _sort_and_peel(x[:, rest], y[:, rest], start)
+    return perimeter, on_hull
 
 
 def _hull_columns(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None

@@ -356,6 +356,32 @@ def test_threaded_chunks_measure_as_one(monkeypatch):
     assert any((h != m.programs[k].hint).any() for k, h in hulls.items())  # hints were updated
 
 
+def test_shared_and_lone_hull_hints_measure_alike(makehuman_female):
+    """Per-body hints that groups of bodies share are checked once per group, the rest body by
+    body: with a group of 30 on the template's hulls, a group of 20 on hulls of other bodies
+    (wrong for them) and 7 bodies each on its own earlier hull, every girth is what it is
+    without hints, and every hint is left holding its body's hull."""
+    t, m = makehuman_female
+    rng = np.random.default_rng(8)
+    p = t.positions[m.vertices].astype(np.float64)
+    bodies = p[None] * rng.uniform(0.85, 1.15, (57, 1, 3)) + rng.normal(0, 0.002, (57, *p.shape))
+    plain = m.measure_proxies(bodies)
+    own = m.hull_hints(57)
+    m.measure_proxies(bodies * 1.001, hulls=own)                 # each body's earlier hulls
+    other = m.hull_hints(1)
+    m.measure_proxies(bodies[-1:] * [1.1, 0.9, 1.0], hulls=other)  # a differently shaped body
+    hulls = {k: np.concatenate([np.repeat(m.programs[k].hint[None], 30, axis=0),
+                                np.repeat(other[k], 20, axis=0), own[k][50:]])
+             for k in own}
+    np.testing.assert_allclose(m.measure_proxies(bodies, hulls=hulls), plain, rtol=1e-14)
+    pts = m._points(np.ascontiguousarray(np.transpose(bodies, (2, 1, 0))))
+    for k, h in hulls.items():
+        x, y = plane_coordinates(pts[:, m.programs[k].points])
+        for q, flags in zip(np.stack([x.T, y.T], -1), h, strict=True):
+            assert _scipy_perimeter(q[flags]) == pytest.approx(_scipy_perimeter(q), rel=1e-12)
+    assert any((other[k] != m.programs[k].hint).any() for k in other)
+
+
 def test_float32_girths_of_noisy_bodies_match_float64():
     """Jittered bodies (2 mm, so that slice points come close together and chords get short)
     measured in float32, with the template's hulls and then with each body's own, agree with
