@@ -77,10 +77,12 @@ class MeasureError(CrowdError, ValueError):
 
 # --- convex hulls of many polygons at once -------------------------------------------------
 #
-# Polygons are laid out point-major: x, y (K, B), one row per point and one column per
-# polygon (body). Shifting a polygon's points, taking some of them, or reducing over them
-# then works on whole contiguous rows of B values, which numpy runs as single flat loops;
-# body-major rows (B, K) cost a loop per body for every sliced operation (2x in all).
+# Polygons come point-major: x, y (K, B), one row per point and one column per polygon
+# (body). Checking one hint shared by all shifts, takes and reduces whole contiguous rows of
+# B values, which numpy runs as single flat loops (body-major rows (B, K) cost a loop per
+# body for every sliced operation: 2x). What follows each polygon's own neighbours (its own
+# hint, the peel) gathers along its points and runs body-major, where they stay in a few
+# cache lines (point-major: 1.8x slower).
 
 def _tolerance(size: np.ndarray) -> np.ndarray:
     """(B,) sizes -> (B,) HULL_ULPS ulps of each: the distance within which a point counts
@@ -96,8 +98,8 @@ def _sum(a: np.ndarray) -> np.ndarray:
 
 
 def _extent(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """(B,) the larger side of each polygon's bounding box, for (K, B) x, y."""
-    return np.maximum(x.max(axis=0) - x.min(axis=0), y.max(axis=0) - y.min(axis=0))
+    """(B,) the larger side of each polygon's bounding box, for body-major (B, K) x, y."""
+    return np.maximum(x.max(axis=1) - x.min(axis=1), y.max(axis=1) - y.min(axis=1))
 
 
 def _next(a: np.ndarray) -> np.ndarray:
@@ -107,44 +109,44 @@ def _next(a: np.ndarray) -> np.ndarray:
 
 
 def _cyclic_neighbours(alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(K, B) bool -> (prev, next) (K, B) int64: the nearest alive entry before and after each
-    entry in its column, cyclically (each column has one), as flat indices into a (K, B)
-    array (for `take`, much cheaper than take_along_axis)."""
-    k, b = alive.shape
-    row = np.arange(k)[:, None]
-    last = np.maximum.accumulate(np.where(alive, row, -1), axis=0)     # alive at or before
-    first = np.minimum.accumulate(np.where(alive, row, k)[::-1], axis=0)[::-1]
-    prev = np.concatenate([last[-1:], last[:-1]], axis=0)
-    prev = np.where(prev < 0, last[-1:], prev)
-    nxt = np.concatenate([first[1:], first[:1]], axis=0)
-    nxt = np.where(nxt >= k, first[:1], nxt)
-    col = np.arange(b)
-    return prev * b + col, nxt * b + col
+    """(B, K) bool -> (prev, next) (B, K) int64: the nearest alive entry before and after each
+    entry in its row, cyclically (each row has one), as flat indices into a (B, K) array (for
+    `take`, much cheaper than take_along_axis)."""
+    b, k = alive.shape
+    col = np.arange(k)
+    last = np.maximum.accumulate(np.where(alive, col, -1), axis=1)     # alive at or before
+    first = np.minimum.accumulate(np.where(alive, col, k)[:, ::-1], axis=1)[:, ::-1]
+    prev = np.concatenate([last[:, -1:], last[:, :-1]], axis=1)
+    prev = np.where(prev < 0, last[:, -1:], prev)
+    nxt = np.concatenate([first[:, 1:], first[:, :1]], axis=1)
+    nxt = np.where(nxt >= k, first[:, :1], nxt)
+    row = k * np.arange(b)[:, None]
+    return prev + row, nxt + row
 
 
 def _peel(x: np.ndarray, y: np.ndarray, alive: np.ndarray
           ) -> tuple[np.ndarray, np.ndarray]:
-    """Convex hulls of star-shaped polygons, every polygon at once.
+    """Convex hulls of star-shaped polygons, every row at once.
 
-    x, y : (K, B) float, each column sorted counter-clockwise about a point c inside its hull
-        (at equal angles nearest first); alive (K, B) bool, the points that may be hull
+    x, y : (B, K) float, each row sorted counter-clockwise about a point c inside its hull
+        (at equal angles nearest first); alive (B, K) bool, the points that may be hull
         vertices (at least every hull vertex; all, when nothing is known).
-    Returns (perimeter (B,), alive (K, B) bool: the hull's vertices, in the columns' order).
+    Returns (perimeter (B,), alive (B, K) bool: the hull's vertices, in the rows' order).
 
     Sklansky's observation, done in parallel: in such a polygon a vertex where the boundary
     turns right lies in the triangle (c, its neighbours), so it is no hull vertex and can go,
     and so can a vertex in line between its neighbours. Each round removes all of them in
-    every polygon at once, and polygons stop when none is left: what remains turns left
-    everywhere, winds once round c, and is the hull. A copy of its predecessor goes only if
-    that one is not going too, so that of two copies of a hull vertex one stays. A convex
-    stretch hidden in a dent loses only its end points each round, so start with `alive` as
-    small as is known.
+    every row at once, and rows stop when none is left: what remains turns left everywhere,
+    winds once round c, and is the hull. A copy of its predecessor goes only if that one is
+    not going too, so that of two copies of a hull vertex one stays. A convex stretch hidden in
+    a dent loses only its end points each round, so start with `alive` as small as is known.
     """
-    tol = _tolerance(_extent(x, y))
+    b, k = x.shape
+    tol = _tolerance(_extent(x, y))[:, None]
     alive = alive.copy()
-    cols = np.arange(x.shape[1])
-    while cols.size:
-        a, xs, ys, t = alive[:, cols], x[:, cols], y[:, cols], tol[cols]
+    rows = np.arange(b)
+    while rows.size:
+        a, xs, ys, t = alive[rows], x[rows], y[rows], tol[rows]
         prev, nxt = _cyclic_neighbours(a)
         ux, uy = xs - xs.take(prev, mode="clip"), ys - ys.take(prev, mode="clip")
         vx, vy = xs.take(nxt, mode="clip") - xs, ys.take(nxt, mode="clip") - ys
@@ -155,19 +157,19 @@ def _peel(x: np.ndarray, y: np.ndarray, alive: np.ndarray
         flat = a & ~right & (turn <= bend) & (ux * vx + uy * vy >= 0)
         apart = lu > t                                # not a copy of its predecessor
         pop = right | (flat & (apart | ~(right | flat).take(prev, mode="clip")))
-        alive[:, cols] = a & ~pop
-        cols = cols[pop.any(axis=0)]
+        alive[rows] = a & ~pop
+        rows = rows[pop.any(axis=1)]
     _, nxt = _cyclic_neighbours(alive)
     dx, dy = x.take(nxt, mode="clip") - x, y.take(nxt, mode="clip") - y
-    return _sum(np.where(alive, np.sqrt(dx * dx + dy * dy), 0.0)), alive
+    return np.where(alive, np.sqrt(dx * dx + dy * dy), 0.0).sum(axis=1), alive
 
 
 def _convex_corners(ex: np.ndarray, ey: np.ndarray, elength: np.ndarray, fx: np.ndarray,
                     fy: np.ndarray, flength: np.ndarray, tol: np.ndarray,
                     skip: np.ndarray | None = None) -> np.ndarray:
-    """Corners from edges e to f (same shapes (M, B); lengths given) that a hull may have:
-    turning left, or so nearly straight on that cutting the corner would shorten the polygon
-    by at most tol / 2 (tol (B,), `_tolerance`). A corner that turns back is never one.
+    """Corners from edges e to f (same shapes; lengths given) that a hull may have: turning
+    left, or so nearly straight on that cutting the corner would shorten the polygon by at
+    most tol / 2 (`_tolerance`, broadcasting against them). A corner that turns back is never one.
     Entries where `skip` is set pass."""
     turn = ex * fy - ey * fx
     ok = (turn >= 0) & (ex * fx + ey * fy >= 0)                  # left, under 90 degrees
@@ -186,8 +188,8 @@ def _convex_corners(ex: np.ndarray, ey: np.ndarray, elength: np.ndarray, fx: np.
 def _on_the_inside(ax: np.ndarray, ay: np.ndarray, ex: np.ndarray, ey: np.ndarray,
                    length: np.ndarray, px: np.ndarray, py: np.ndarray, tol: np.ndarray,
                    skip: np.ndarray | None = None) -> np.ndarray:
-    """Points p left of edges a -> a + e (all (M, B); `length` |e|), or so little right of
-    them that the hull through p would be at most tol / 2 (tol (B,)) longer. Entries where
+    """Points p left of edges a -> a + e (all one shape; `length` |e|), or so little right of
+    them that the hull through p would be at most tol / 2 (broadcasting) longer. Entries where
     `skip` is set pass."""
     qx, qy = px - ax, py - ay
     ok = ex * qy - ey * qx >= 0
@@ -201,12 +203,12 @@ def _on_the_inside(ax: np.ndarray, ay: np.ndarray, ex: np.ndarray, ey: np.ndarra
 
 def _hull_from_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Try given hull vertices as each polygon's hull.
+    """Try given hull vertices as each row's hull.
 
-    x, y : (K, B) float about the polygons' centroids c (the origin), each column in a cyclic
-        order round c (a slice loop's, or any order its previous hull was found in);
-        hint : (K, B) bool, at least 3 set per column.
-    Returns (perimeter (B,), ok (B,) bool, inside (K, B) bool, hint (K, B) bool: the hint
+    x, y : (B, K) float about the rows' centroids c (the origin), in a cyclic order round c (a
+        slice loop's, or any order a row's previous hull was found in); hint : (B, K) bool,
+        at least 3 set per row.
+    Returns (perimeter (B,), ok (B,) bool, inside (B, K) bool, hint (B, K) bool: the hint
     less copies of their hinted predecessor (within `_tolerance` of the hinted polygon's
     perimeter / pi, the size of a circle of that perimeter), whose zero edges would hide a
     turn; they join the other points). A point is inside when it is no hint and lies in the
@@ -221,7 +223,7 @@ def _hull_from_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
     prev, nxt = _cyclic_neighbours(hint)
     ux, uy = x - x.take(prev, mode="clip"), y - y.take(prev, mode="clip")
     lu = np.sqrt(ux * ux + uy * uy)                   # at a hinted point: its edge from prev
-    tol = _tolerance(_sum(np.where(hint, lu, 0.0)) / np.pi)
+    tol = _tolerance(np.where(hint, lu, 0.0).sum(axis=1) / np.pi)[:, None]
     copy = hint & (lu <= tol)
     if copy.any():
         hint = hint & ~copy
@@ -238,14 +240,14 @@ def _hull_from_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
     # ... and the edges wind once round c (all turns left with c inside also holds for a
     # pentagram): with c on their left, edges cross the ray from c along +x upwards only, so
     # the winding number is the count of edges that cross the line y = 0 upwards.
-    winding = (hint & (y < 0) & (by >= 0)).sum(axis=0)
-    ok = np.where(hint, vertex_ok, True).all(axis=0) & (winding == 1)
+    winding = np.count_nonzero(hint & (y < 0) & (by >= 0), axis=1)
+    ok = np.where(hint, vertex_ok, True).all(axis=1) & (winding == 1)
     inside = ~hint & (ax * y - ay * x >= 0)                       # left of c -> a
     inside &= x * by - y * bx >= 0                                # left of b -> c
     inside &= _on_the_inside(ax, ay, bx - ax, by - ay, lv.take(prev, mode="clip"), x, y,
                              tol, skip=hint)                      # of a -> b (a's edge)
-    ok &= (hint | inside).all(axis=0)
-    return _sum(np.where(hint, lv, 0.0)), ok, inside, hint
+    ok &= (hint | inside).all(axis=1)
+    return np.where(hint, lv, 0.0).sum(axis=1), ok, inside, hint
 
 
 def _hull_from_shared_hint(x: np.ndarray, y: np.ndarray, hint: np.ndarray
@@ -317,6 +319,8 @@ def hull_perimeter_xy(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None = No
     if (hint == hint[:, :1]).all():
         return _hull_shared(x, y, hint[:, 0]) if np.count_nonzero(hint[:, 0]) >= 3 else \
             _hull_columns(x, y, None)
+    if b < SHARED_HINT_BODIES:
+        return _hull_columns(x, y, hint)
     # Per-body hints are mostly a few patterns (a fit's bodies keep the template's hull on
     # most girths, and nudged copies of one body share theirs): each pattern that enough
     # bodies share is checked as one shared hint, the other bodies each on their own. Bodies
@@ -358,8 +362,8 @@ def _hull_shared(x: np.ndarray, y: np.ndarray, hint: np.ndarray
         # first one of them, whose hull is then the shared hint of the others (copies of one
         # body nudged apart, as in a Jacobian, mostly share it), then the others.
         first = cols[:1]
-        perimeter[first], on_hull[:, first] = _sort_and_peel(x[:, first], y[:, first],
-                                                             ~proven[:, :1])
+        perimeter[first], on_hull[:, first] = _hull_columns(x[:, first], y[:, first],
+                                                            start=~proven[:, :1])
         rest, start = cols[1:], ~proven[:, 1:]
         if rest.size and np.count_nonzero(on_hull[:, first]) >= 3:
             near = on_hull[:, first[0]]
@@ -367,50 +371,64 @@ def _hull_shared(x: np.ndarray, y: np.ndarray, hint: np.ndarray
             perimeter[rest[ok]], on_hull[:, rest[ok]] = per[ok], near[:, None]
             rest, start = rest[~ok], start[:, ~ok]
         if rest.size:
-            perimeter[rest], on_hull[:, rest] = _sort_and_peel(x[:, rest], y[:, rest], start)
+            perimeter[rest], on_hull[:, rest] = _hull_columns(x[:, rest], y[:, rest],
+                                                              start=start)
     return perimeter, on_hull
 
 
-def _hull_columns(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """`hull_perimeter_xy` with a hint per polygon (or none): each polygon's hint checked on
-    its own, the polygons it fails sorted and peeled."""
-    k, b = x.shape
+def _hull_columns(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None = None,
+                  start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """`hull_perimeter_xy` with a hint per polygon (or none) or, given `start` (K, B) bool, the
+    points that may be hull vertices, sorted and peeled from those. Works body-major (B, K):
+    finding each polygon's own neighbours gathers along its points, which row by row stays in
+    a few cache lines and point-major strides across all the bodies."""
+    xb, yb = np.ascontiguousarray(x.T), np.ascontiguousarray(y.T)
+    if start is not None:
+        per, on_hull = _sort_and_peel(xb, yb, np.ascontiguousarray(start.T))
+    else:
+        per, on_hull = _hull_rows(xb, yb, None if hint is None else
+                                  np.ascontiguousarray(np.broadcast_to(hint, x.shape).T))
+    return per, np.ascontiguousarray(on_hull.T)
+
+
+def _hull_rows(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """`hull_perimeter_xy` with a hint per row (or none): each row's hint checked on its own,
+    the rows it fails sorted and peeled."""
+    b, k = x.shape
     perimeter = np.zeros(b, dtype=x.dtype)
-    on_hull = np.zeros((k, b), dtype=bool)
+    on_hull = np.zeros((b, k), dtype=bool)
     todo = np.ones(b, dtype=bool)
-    start = np.ones((k, b), dtype=bool)          # points that may be hull vertices
+    start = np.ones((b, k), dtype=bool)          # points that may be hull vertices
     if hint is not None:
-        hint = np.broadcast_to(np.asarray(hint, dtype=bool), (k, b))
-        hinted = np.count_nonzero(hint, axis=0) >= 3
+        hint = np.broadcast_to(np.asarray(hint, dtype=bool), (b, k))
+        hinted = np.count_nonzero(hint, axis=1) >= 3
         if hinted.any():
-            per, ok, inside, used = _hull_from_hint(x[:, hinted], y[:, hinted],
-                                                    hint[:, hinted])
-            cols = np.nonzero(hinted)[0]
-            perimeter[cols[ok]] = per[ok]
-            on_hull[:, cols[ok]] = used[:, ok]
-            todo[cols[ok]] = False
-            start[:, cols] = ~inside
+            per, ok, inside, used = _hull_from_hint(x[hinted], y[hinted], hint[hinted])
+            rows = np.nonzero(hinted)[0]
+            perimeter[rows[ok]] = per[ok]
+            on_hull[rows[ok]] = used[ok]
+            todo[rows[ok]] = False
+            start[rows] = ~inside
     if todo.any():
-        perimeter[todo], on_hull[:, todo] = _sort_and_peel(x[:, todo], y[:, todo],
-                                                           start[:, todo])
+        perimeter[todo], on_hull[todo] = _sort_and_peel(x[todo], y[todo], start[todo])
     return perimeter, on_hull
 
 
 def _sort_and_peel(x: np.ndarray, y: np.ndarray, start: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Hulls of polygons' points in any order: x, y (K, B), start (K, B) bool the points that
-    may be hull vertices. Returns (perimeter (B,), on_hull (K, B) bool)."""
+    """Hulls of rows of points in any order: x, y (B, K), start (B, K) bool the points that
+    may be hull vertices. Returns (perimeter (B,), on_hull (B, K) bool)."""
     # In float64 whatever the input: one rounding that flips a near-straight turn in a thin
     # slice would cost more than the bit.
     sx, sy = x.astype(np.float64), y.astype(np.float64)
-    dx, dy = sx - sx.mean(axis=0), sy - sy.mean(axis=0)
+    dx, dy = sx - sx.mean(axis=1, keepdims=True), sy - sy.mean(axis=1, keepdims=True)
     # By angle about the centroid; at equal angles nearest first.
-    order = np.lexsort((dx * dx + dy * dy, np.arctan2(dy, dx)), axis=0)
-    ox, oy = np.take_along_axis(sx, order, axis=0), np.take_along_axis(sy, order, axis=0)
-    per, alive = _peel(ox, oy, np.take_along_axis(start, order, axis=0))
+    order = np.lexsort((dx * dx + dy * dy, np.arctan2(dy, dx)), axis=-1)
+    ox, oy = np.take_along_axis(sx, order, axis=1), np.take_along_axis(sy, order, axis=1)
+    per, alive = _peel(ox, oy, np.take_along_axis(start, order, axis=1))
     on_hull = np.zeros(alive.shape, dtype=bool)
-    np.put_along_axis(on_hull, order, alive, axis=0)
+    np.put_along_axis(on_hull, order, alive, axis=1)
     return per.astype(x.dtype), on_hull
 
 
