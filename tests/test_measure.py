@@ -180,14 +180,29 @@ def test_hull_hint_shortcut_refuses_a_pentagram():
     assert per[0] == pytest.approx(10 * np.sin(np.pi / 5), rel=1e-12)
 
 
+def _jittered_proxies(t, m, n: int, seed: int) -> np.ndarray:
+    """(n, U, 3) float64 proxy vertices of the template scaled per axis (0.85-1.15) and
+    jittered by 2 mm, so that hulls differ from body to body."""
+    rng = np.random.default_rng(seed)
+    p = t.positions[m.vertices].astype(np.float64)
+    return p[None] * rng.uniform(0.85, 1.15, (n, 1, 3)) + rng.normal(0, 0.002, (n, *p.shape))
+
+
+def _assert_hints_hold_hulls(m, bodies: np.ndarray, hulls: dict[int, np.ndarray]) -> None:
+    """Each body's hint holds its girths' hull vertices (the perimeter scipy gives them)."""
+    pts = m._points(np.ascontiguousarray(np.transpose(bodies, (2, 1, 0))))
+    for k, h in hulls.items():
+        x, y = plane_coordinates(pts[:, m.programs[k].points])
+        for q, flags in zip(np.stack([x.T, y.T], -1), h, strict=True):
+            assert _scipy_perimeter(q[flags]) == pytest.approx(_scipy_perimeter(q), rel=1e-12)
+
+
 def test_per_body_hulls_change_nothing_but_time(makehuman_female):
     """measure_proxies with per-body hull hints (the template's, then each body's own from the
     call before, as a fit passes them) gives what it gives without, and leaves in the hints
     every body's hull vertices."""
     t, m = makehuman_female
-    rng = np.random.default_rng(2)
-    p = t.positions[m.vertices].astype(np.float64)
-    bodies = p[None] * rng.uniform(0.85, 1.15, (5, 1, 3)) + rng.normal(0, 0.002, (5, *p.shape))
+    bodies = _jittered_proxies(t, m, 5, seed=2)
     plain = m.measure_proxies(bodies)
     hulls = m.hull_hints(5)
     assert all(h.shape == (5, m.programs[k].points.size) for k, h in hulls.items())
@@ -195,11 +210,7 @@ def test_per_body_hulls_change_nothing_but_time(makehuman_female):
     moved = bodies * [1.01, 1.0, 0.98]
     np.testing.assert_allclose(m.measure_proxies(moved, hulls=hulls), m.measure_proxies(moved),
                                rtol=1e-14)
-    pts = m._points(np.ascontiguousarray(np.transpose(moved, (2, 1, 0))))
-    for k, h in hulls.items():   # each body's hint now holds its hull's vertices
-        x, y = plane_coordinates(pts[:, m.programs[k].points])
-        for q, flags in zip(np.stack([x.T, y.T], -1), h, strict=True):
-            assert _scipy_perimeter(q[flags]) == pytest.approx(_scipy_perimeter(q), rel=1e-12)
+    _assert_hints_hold_hulls(m, moved, hulls)
     with pytest.raises(MeasureError, match="hull hints"):
         m.measure_proxies(bodies, hulls={0: np.ones((4, 3), bool)})
 
@@ -362,9 +373,7 @@ def test_shared_and_lone_hull_hints_measure_alike(makehuman_female):
     (wrong for them) and 7 bodies each on its own earlier hull, every girth is what it is
     without hints, and every hint is left holding its body's hull."""
     t, m = makehuman_female
-    rng = np.random.default_rng(8)
-    p = t.positions[m.vertices].astype(np.float64)
-    bodies = p[None] * rng.uniform(0.85, 1.15, (57, 1, 3)) + rng.normal(0, 0.002, (57, *p.shape))
+    bodies = _jittered_proxies(t, m, 57, seed=8)
     plain = m.measure_proxies(bodies)
     own = m.hull_hints(57)
     m.measure_proxies(bodies * 1.001, hulls=own)                 # each body's earlier hulls
@@ -374,11 +383,7 @@ def test_shared_and_lone_hull_hints_measure_alike(makehuman_female):
                                 np.repeat(other[k], 20, axis=0), own[k][50:]])
              for k in own}
     np.testing.assert_allclose(m.measure_proxies(bodies, hulls=hulls), plain, rtol=1e-14)
-    pts = m._points(np.ascontiguousarray(np.transpose(bodies, (2, 1, 0))))
-    for k, h in hulls.items():
-        x, y = plane_coordinates(pts[:, m.programs[k].points])
-        for q, flags in zip(np.stack([x.T, y.T], -1), h, strict=True):
-            assert _scipy_perimeter(q[flags]) == pytest.approx(_scipy_perimeter(q), rel=1e-12)
+    _assert_hints_hold_hulls(m, bodies, hulls)
     assert any((other[k] != m.programs[k].hint).any() for k in other)
 
 
