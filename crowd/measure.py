@@ -43,11 +43,14 @@ MM_PER_M = 1000.0  # templates are in metres (glTF), measurements in millimetres
 GIRTH_MODES = ("hull", "polygon")
 # Hull tests work within tol, this many float ulps of the slice's size (2.7 µm for a 36 cm
 # slice in float32, 5e-15 m in float64: far above the rounding of coordinates taken about the
-# slice's centre). Points closer than tol count as copies, and a hint is taken for a body's
-# hull when each of its corners that does not plainly turn left, and each point it leaves
-# outside, changes the perimeter by at most tol / 2: a bound on the perimeter itself, where a
-# bound on cross products admitted points far outside short chords (0.2 mm of girth lost on
-# bodies jittered by 2 mm, up to 30 µm on fitted ones).
+# slice's centre). The size is the larger side of the points' bounding box for the peel, and
+# the hinted polygon's perimeter / pi for hint checks (a sum they need anyway; within a
+# factor 0.64-1.41 of the side for a convex polygon). Points closer than tol count as
+# copies, and a hint is taken for a body's hull when each of its corners that does not
+# plainly turn left, and each point it leaves outside, changes the perimeter by at most
+# tol / 2: a bound on the perimeter itself, where a bound on cross products admitted points
+# far outside short chords (0.2 mm of girth lost on bodies jittered by 2 mm, up to 30 µm on
+# fitted ones).
 HULL_ULPS = 64
 # Bodies are measured in chunks of about this many (body, proxy point) pairs, bounding the
 # temporaries to a few hundred MB.
@@ -393,8 +396,8 @@ def _hull_columns(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None = None,
 
 def _hull_rows(x: np.ndarray, y: np.ndarray, hint: np.ndarray | None
                ) -> tuple[np.ndarray, np.ndarray]:
-    """`hull_perimeter_xy` with a hint per row (or none): each row's hint checked on its own,
-    the rows it fails sorted and peeled."""
+    """`hull_perimeter_xy` body-major, x, y (B, K), with a hint (B, K) per row (or none): each
+    row's hint checked on its own, the rows it fails sorted and peeled."""
     b, k = x.shape
     perimeter = np.zeros(b, dtype=x.dtype)
     on_hull = np.zeros((b, k), dtype=bool)
