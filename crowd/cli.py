@@ -133,10 +133,10 @@ def cmd_fit(args: argparse.Namespace) -> int:
             print(f"{key:<18} target {m['target']:>8.1f}  achieved {m['achieved']:>8.1f}  "
                   f"error {m['error']:>+7.2f} mm{mapped}")
             if abs(m["error"]) > 1.0:
-                missed.append(key)
-    if missed:
-        print(f"crowd fit: best effort: {', '.join(missed)} off by more than 1 mm (see the "
-              "residuals above)", file=sys.stderr)
+                missed.append(f"{key} off by {m['error']:+.1f} mm: "
+                              + m.get("why", "on the written mesh (float32 vertices)"))
+    for miss in missed:
+        print(f"crowd fit: best effort: {miss}", file=sys.stderr)
     return 0
 
 
@@ -249,7 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "ansur2:<female|male>:<SubjectId> for an ANSUR II subject")
     p.add_argument("--out", required=True, help="avatar .glb to write (never the template)")
     p.add_argument("--report", help='JSON report to write: {"measurements": {key: {"target", '
-                                    '"achieved", "error", "requested"}}, "params", ...}')
+                                    '"achieved", "error", "requested", "why" (where missed)}}, '
+                                    '"params", ...}')
     p.add_argument("--best-effort", action="store_true",
                    help="write the nearest body with per-key residuals instead of failing on "
                         "unreachable or contradictory targets")

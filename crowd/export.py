@@ -264,13 +264,16 @@ def read_targets(spec: str) -> dict[str, float]:
 def report(fitted: Fit, achieved: np.ndarray, model: BodyModel, body: Template,
            extra: dict | None = None, survey: dict[str, float] | None = None) -> dict:
     """The JSON report of one fitted body: per key target, achieved (measured on the written
-    mesh), error (mm) and whether it was requested, plus the survey's own value where a
-    survey value was mapped to the target (`survey`, `to_template`); the parameters; notes."""
+    mesh), error (mm) and whether it was requested, plus why a key is off its target (the
+    fit's reason, `Fit.why`) and the survey's own value where a survey value was mapped to the
+    target (`survey`, `to_template`); the parameters; notes."""
     meas = {}
     for j, k in enumerate(KEYS):
         t, a = float(fitted.target[0, j]), float(achieved[j])
         meas[k] = {"target": round(t, 3), "achieved": round(a, 3), "error": round(a - t, 3),
                    "requested": bool(fitted.requested[j])}
+        if k in fitted.why[0]:
+            meas[k]["why"] = fitted.why[0][k]
         if survey and k in survey:
             meas[k]["survey"] = round(float(survey[k]), 3)
     err = [abs(meas[k]["error"]) for k in KEYS if meas[k]["requested"]]

@@ -33,20 +33,21 @@ set together), unless best_effort, which returns the nearest bodies found with t
 residuals instead (aiming at what the bounds allow, so one impossible key does not drag the
 rest of the body along).
 
-What the mannequins cannot reach: the two crotch curves (front and back lower torso) for some
-subjects. Their split is the curve's lowest point, in the seat between the legs 7 mm (man) and
-52 mm (woman) behind the hip joints, and the back curve follows the gluteal cleft where
-ANSUR's tape bridges it, so the templates' back curve is 75-100 mm shorter than ANSUR II's
-mean (-2.6 to -3.6 SD); the belly, buttock and crotch-shift fields make up the difference. Out
-of reach: subjects whose front curve is shorter than the crotch-to-waist rise (waist_height -
-inside_leg), 5% of ANSUR II men and 0.6% of the women, a contradiction by this definition
-(ANSUR's crotch point is not the curve's lowest point), which fit() refuses without
-best_effort, and about as many men again whose front curve is less than ~10 mm longer than the
-rise: the front curve has to cross the front of the seat to reach its lowest point. The seat
-between the legs scales with the belly's depth and the buttocks' underside reaches back with
-the crotch shift (crowd.body's lower-torso profile). Of 1,000 random subjects about one man in
-ten and 2.5% of the women are left out of reach within 1 mm; the solver's compromise leaves
-their residual on the trunk's keys (hip, waist, both curves).
+What the mannequins cannot reach: the crotch curves against the crotch-to-waist rise
+(waist_height - inside_leg). A curve from the waist down to the crotch's lowest point, where
+the front and back curves split, is at least as long as the rise; on these mannequins the
+front one stays some 10 mm longer still, as it crosses the belly (flat at the belly's bound)
+and the front of the seat between the legs. ANSUR II's crotch point is not that lowest point:
+its front crotch length is shorter than the rise for 5.1% of the men and 0.6% of the women.
+As the templates get them (`crowd.anthropometry.to_template`), 115 of the 4,082 men and 20 of
+the 1,986 women ask for a front or back curve no longer than the rise, which fit() refuses as
+contradictory without best_effort; of the 122 men and 44 women who ask for one within 10 mm
+of it, 78 and 9 are out of reach; 7 of each ask for a rise shorter than the pelvis bone's
+bound allows (under 0.68 of the template's). Where keys cannot all be met, the compromise is
+the nearest body in mm with the crotch curves weighted a tenth (COMPROMISE_WEIGHT), so those
+bodies keep their heights and girths and the curves take the miss: the mannequins reach
+every key within 1 mm for 98.2% of all ANSUR II women and 95.1% of the men, and every key but
+the crotch curves for 99.6% and 99.9%. `Fit.why` says, per body and key missed, why.
 """
 
 from __future__ import annotations
@@ -97,6 +98,10 @@ CURVATURE_TRUST = 0.2    # ... kept where they move no log multiplier this far (
 RANGE_SLACK = 0.25   # a linear estimate of a multiplier this far past its bounds is out of
 # range (the estimate is only first order: nearer the bounds the solver decides)
 KEY_ID = {k: i for i, k in enumerate(KEYS)}
+# Where a body's targets cannot all be met, the least-squares compromise weighs each key's
+# residual in mm by this: the crotch curves give way before the heights and girths.
+COMPROMISE_WEIGHT = {"front_lower_torso": 0.1, "back_lower_torso": 0.1}
+_WEIGHT = np.array([COMPROMISE_WEIGHT.get(k, 1.0) for k in KEYS])
 # Key param column order: row i of the Jacobian is key i, column j is the multiplier of key j.
 _COLUMN = np.array([PARAM_ID[KEY_PARAM[k]] for k in KEYS])
 # (2, 21) lower and upper bound of each key's multiplier.
@@ -123,6 +128,7 @@ class Fit:
     requested : (21,) bool, the keys the caller asked for.
     converged : (N,) bool, every key within ACCURACY_MM (always true unless best_effort).
     iterations : solver iterations of the slowest body.
+    why : per body, {key: why it is off by more than ACCURACY_MM} (empty where converged).
     """
 
     params: np.ndarray
@@ -131,6 +137,7 @@ class Fit:
     requested: np.ndarray
     converged: np.ndarray
     iterations: int
+    why: list[dict[str, str]]
 
     @property
     def residual(self) -> np.ndarray:
@@ -138,10 +145,14 @@ class Fit:
         return self.achieved - self.target
 
     def measurements(self, i: int = 0) -> dict[str, dict[str, float | bool]]:
-        """Body i per key: target, achieved, error (mm) and whether it was requested."""
-        return {k: {"target": float(self.target[i, j]), "achieved": float(self.achieved[i, j]),
-                    "error": float(self.achieved[i, j] - self.target[i, j]),
-                    "requested": bool(self.requested[j])} for j, k in enumerate(KEYS)}
+        """Body i per key: target, achieved, error (mm), whether it was requested and, for a
+        key off by more than ACCURACY_MM, why."""
+        out = {k: {"target": float(self.target[i, j]), "achieved": float(self.achieved[i, j]),
+                   "error": float(self.achieved[i, j] - self.target[i, j]),
+                   "requested": bool(self.requested[j])} for j, k in enumerate(KEYS)}
+        for k, why in self.why[i].items():
+            out[k]["why"] = why
+        return out
 
 
 def _model(template_or_model: Template | BodyModel) -> BodyModel:
@@ -202,17 +213,14 @@ def full_targets(model: BodyModel, targets: Mapping[str, object], contradictions
     return target, requested
 
 
-def _check_consistent(target: np.ndarray, requested: np.ndarray) -> None:
-    """FitError for targets no body can have: each rule is geometric, not statistical."""
+def _contradictions(target: np.ndarray) -> list[tuple[tuple[str, ...], np.ndarray, str]]:
+    """The targets (N, 21) no body can have, per rule: (keys, (N,) bool bodies breaking it,
+    why). Each rule is geometric, not statistical."""
     def col(k: str) -> np.ndarray:
         return target[:, KEY_ID[k]]
 
-    def name(k: str) -> str:
-        return k if requested[KEY_ID[k]] else f"{k} (the template's, not requested)"
-
     crotch_rise = col("waist_height") - col("inside_leg")
-    rules = [
-        # (keys, bodies violating, why)
+    return [
         (("inside_leg", "waist_height"), col("inside_leg") >= col("waist_height"),
          "the crotch must lie below the waist"),
         (("waist_knee_length", "waist_height"), col("waist_knee_length") >= col("waist_height"),
@@ -233,10 +241,46 @@ def _check_consistent(target: np.ndarray, requested: np.ndarray) -> None:
          "the back crotch curve spans at least the rise from crotch to waist "
          "(waist_height - inside_leg)"),
     ]
-    for keys, bad, why in rules:
+
+
+def _check_consistent(target: np.ndarray, requested: np.ndarray) -> None:
+    """FitError for the first contradiction (`_contradictions`) among requested keys."""
+    def name(k: str) -> str:
+        return k if requested[KEY_ID[k]] else f"{k} (the template's, not requested)"
+
+    for keys, bad, why in _contradictions(target):
         if bad.any() and any(requested[KEY_ID[k]] for k in keys):
             raise FitError(f"contradictory targets {', '.join(name(k) for k in keys)} "
                            f"({_bodies(bad)}): {why}", list(keys))
+
+
+def _reasons(target: np.ndarray, params: np.ndarray, residual: np.ndarray
+             ) -> list[dict[str, str]]:
+    """Per body, {key: why} for each key off its target by more than ACCURACY_MM: the
+    contradiction it is part of, else its own multiplier held at a bound, else that it cannot
+    be met together with the other targets (naming the body's multipliers at their bounds)."""
+    miss = np.abs(residual) > ACCURACY_MM
+    out: list[dict[str, str]] = [{} for _ in range(miss.shape[0])]
+    rows = np.nonzero(miss.any(axis=1))[0]
+    if not rows.size:
+        return out
+    rules = _contradictions(target[rows])
+    x = params[rows][:, _COLUMN]
+    low, high = x <= _BOUNDS[0] * (1 + 1e-9), x >= _BOUNDS[1] * (1 - 1e-9)
+    for n, i in enumerate(rows):
+        held = [f"{KEY_PARAM[KEYS[j]]} {_BOUNDS[0 if low[n, j] else 1, j]:g}"
+                for j in np.nonzero(low[n] | high[n])[0]]
+        for j in np.nonzero(miss[i])[0]:
+            k = KEYS[j]
+            why = next((f"contradictory targets {', '.join(keys)}: {text}"
+                        for keys, bad, text in rules if bad[n] and k in keys), None)
+            if why is None and (low[n, j] or high[n, j]):
+                why = (f"its multiplier ({KEY_PARAM[k]}) is held at its bound "
+                       f"{_BOUNDS[0 if low[n, j] else 1, j]:g}")
+            out[i][k] = why or ("not reachable together with the other targets on this "
+                                "template" + (f" (at their bounds: {', '.join(held)})"
+                                              if held else ""))
+    return out
 
 
 class _Proxies:
@@ -489,6 +533,10 @@ def _solve(model: BodyModel, target: np.ndarray, tol: float, max_iter: int
         jac = curve(x)
     else:
         jac = np.repeat(j0[None], n, axis=0)
+    # Residuals weighted as mm (log residual x target) times the key's weight, in metres so
+    # they stay near the log residuals' scale.
+    weight = target * _WEIGHT / 1000.0
+    jac *= weight[:, :, None]
 
     # Each body's girth hulls from its last evaluation (at first the mean body's): steps are
     # small, so they mostly still are its hulls, which saves the full hull computation.
@@ -499,12 +547,12 @@ def _solve(model: BodyModel, target: np.ndarray, tol: float, max_iter: int
         m = _measure(ev, xs, hulls=h)
         for k, a in hulls.items():
             a[rows] = h[k]
-        return np.log(m) - goal[rows]
+        return (np.log(m) - goal[rows]) * weight[rows]
 
-    x, r, iterations = _levenberg_broyden(f, x, jac, target, tol, max_iter)
+    x, r, iterations = _levenberg_broyden(f, x, jac, target / weight, tol, max_iter)
     params = np.ones((n, len(PARAMS)))
     params[:, _COLUMN] = np.clip(np.exp(x), _BOUNDS[0], _BOUNDS[1])
-    return params, np.exp(r + goal), iterations
+    return params, np.exp(r / weight + goal), iterations
 
 
 def fit(template_or_model: Template | BodyModel, targets: Mapping[str, object],
@@ -541,25 +589,20 @@ def fit(template_or_model: Template | BodyModel, targets: Mapping[str, object],
     aim = np.where(out.any(axis=1, keepdims=True), reachable, target)
     params, achieved, it = _solve(model, aim, tol, max_iterations)
     residual = achieved - target
-    miss = np.abs(residual) > ACCURACY_MM
-    converged = ~miss.any(axis=1)
+    why = _reasons(target, params, residual)
+    converged = np.array([not w for w in why])
     if not best_effort and not converged.all():
-        keys = [KEYS[j] for j in np.nonzero(miss.any(axis=0))[0]]
-        x = params[:, _COLUMN]
-        edge = (x <= _BOUNDS[0] * (1 + 1e-9)) | (x >= _BOUNDS[1] * (1 - 1e-9))
+        miss = np.abs(residual) > ACCURACY_MM
         parts = []
-        for k in keys:
-            j = KEY_ID[k]
+        for j in np.nonzero(miss.any(axis=0))[0]:
             rows = miss[:, j]
             worst = int(np.argmax(np.abs(residual[:, j]) * rows))
-            why = (f"its multiplier ({KEY_PARAM[k]}) would leave [{_BOUNDS[0, j]}, "
-                   f"{_BOUNDS[1, j]}]" if (edge[:, j] & rows).any() else
-                   "not reachable together with the other targets on this template")
-            parts.append(f"{k}: {_bodies(rows)}, worst residual {residual[worst, j]:+.1f} mm "
-                         f"(target {target[worst, j]:.1f}); {why}")
+            parts.append(f"{KEYS[j]}: {_bodies(rows)}, worst residual {residual[worst, j]:+.1f} "
+                         f"mm (target {target[worst, j]:.1f}); {why[worst][KEYS[j]]}")
         notes = "".join(f"\n  note: {s}" for s in model.notes)
         raise FitError(f"{model.name}: targets not reached within {ACCURACY_MM} mm (use "
                        "best_effort / --best-effort for the nearest body):\n  "
-                       + "\n  ".join(parts) + notes, keys)
+                       + "\n  ".join(parts) + notes,
+                       [KEYS[j] for j in np.nonzero(miss.any(axis=0))[0]])
     return Fit(params=params, target=target, achieved=achieved, requested=requested,
-               converged=converged, iterations=it)
+               converged=converged, iterations=it, why=why)

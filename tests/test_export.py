@@ -141,9 +141,10 @@ def test_bad_targets_fail_clearly_and_write_nothing(template, tmp_path, capsys):
     report = tmp_path / "r.json"
     assert main(["fit", str(template), "--targets", str(bad), "--out", str(out), "--report",
                  str(report), "--best-effort"]) == 0
-    assert "best effort" in capsys.readouterr().err
+    assert "crotch must lie below the waist" in capsys.readouterr().err
     doc = json.loads(report.read_text())
     assert not doc["converged"] and doc["max_error_mm"] > 1.0
+    assert "crotch must lie below the waist" in doc["measurements"]["inside_leg"]["why"]
     assert out.exists()
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
 

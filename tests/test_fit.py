@@ -34,10 +34,11 @@ ANSUR = SHARED / "data" / "ansur2"
 needs_ansur = pytest.mark.skipif(not ANSUR.is_dir(),
                                  reason="../shared/data/ansur2 not present (ANSUR II CSVs)")
 # Share of ANSUR II subjects whose 19 measurements, mapped to the template (`to_template`),
-# the mannequins reach within 1 mm: over 1,000 random subjects 98.7% of the women and 95.7% of
-# the men (60 here: 98.3% and 98.3%). Most men left ask for crotch curves the mannequin's
-# lower torso cannot make, 2.7% of them even a front curve shorter than the crotch-to-waist
-# rise (crowd.fit's docstring, benchmarks/RESULTS.md).
+# the mannequins reach within 1 mm: over 1,000 random subjects 98.6% of the women and 95.5% of
+# the men (60 here: 96.7% and 96.7%). Most men left ask for a front crotch curve the
+# mannequin's lower torso cannot make, 2.7% of them even one shorter than the crotch-to-waist
+# rise; their bodies meet the other keys and miss the curve (crowd.fit's docstring,
+# benchmarks/RESULTS.md).
 REACH = {"female": 0.95, "male": 0.93}
 SUBJECTS = 60
 
@@ -71,6 +72,28 @@ def test_ansur_subjects_measure_their_targets_on_the_deformed_mesh(models, sex):
     assert err.max() <= ACCURACY_MM
     held = [j for j in range(len(KEYS)) if j not in requested]        # knee girth, scye
     assert np.abs(measured[:, held] - model.measurer.values[held]).max() <= ACCURACY_MM
+
+
+@needs_ansur
+def test_crotch_curves_give_way_where_the_survey_contradicts_the_rise(models):
+    """ANSUR II men whose front crotch length is shorter than their crotch-to-waist rise (as
+    mapped to the template): best effort keeps every other key within 1 mm (their rise is not
+    so short that the pelvis bone stops at its bound) and says why the curve is off."""
+    model = models["male"]
+    real = survey_keys(ansur2_survey("male"), weight=False)
+    t = to_template(real, model.measurer.as_dict(model.measurer.values), survey_means("male"))
+    rise = t["waist_height"] - t["inside_leg"]
+    base = model.measurer.as_dict(model.measurer.values)
+    pick = np.nonzero((t["front_lower_torso"] < rise - 5.0)
+                      & (rise > 0.8 * (base["waist_height"] - base["inside_leg"])))[0][:6]
+    assert pick.size == 6
+    f = fit(model, {k: v[pick] for k, v in t.items()}, best_effort=True)
+    front = KEYS.index("front_lower_torso")
+    others = [j for j, k in enumerate(KEYS) if k not in ("front_lower_torso", "back_lower_torso")]
+    assert np.abs(f.residual[:, others]).max() <= ACCURACY_MM
+    assert (f.residual[:, front] > 5.0).all()
+    assert all("front crotch curve spans at least the rise" in w["front_lower_torso"]
+               for w in f.why)
 
 
 @needs_ansur
@@ -176,6 +199,7 @@ def test_contradictions_are_named_and_best_effort_answers_them(models):
     f = fit(model, {"inside_leg": 900.0, "waist_height": 880.0}, best_effort=True)
     assert not f.converged[0]
     assert f.residual[0, KEYS.index("inside_leg")] != pytest.approx(0.0, abs=ACCURACY_MM)
+    assert "crotch must lie below the waist" in f.why[0]["inside_leg"]
 
 
 def test_multipliers_at_their_bounds_are_measured(models):
