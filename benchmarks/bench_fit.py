@@ -11,14 +11,17 @@ the chest width are mapped to the template as ratios to the survey's mean (`to_t
         [--repeats 3]
 
 Prints the fit time, the best of --repeats fits of the same bodies (the template's analysis,
-done once, is timed apart), how many bodies reached every key within 1 mm, and per key the
-max and 95th-percentile |error| over all bodies and over the ones reached.
+done once, is timed apart), how many bodies reached every key within 1 mm (and every key but
+the crotch curves), per key the max and 95th-percentile |error| over all bodies and over the
+ones reached, and why keys were missed (`Fit.why`: a contradiction, the key's multiplier at
+its bound, or neither).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from collections import Counter
 
 import numpy as np
 
@@ -30,6 +33,7 @@ from crowd.landmarks import KEYS
 from crowd.resources import default_template_path
 
 CHUNK = 100  # bodies deformed at once when measuring afresh
+CURVES = ("front_lower_torso", "back_lower_torso")  # the keys that give way first
 
 
 def targets_for(model, real: dict[str, np.ndarray], sex: str) -> dict[str, np.ndarray]:
@@ -65,11 +69,18 @@ def run(sex: str, bodies: int, seed: int, repeats: int) -> None:
         for lo in range(0, bodies, CHUNK)])
     err = np.abs(measured - f.target)
     ok = (err <= ACCURACY_MM).all(axis=1)
+    trunk = [j for j, k in enumerate(KEYS) if k not in CURVES]
+    ok_but = (err[:, trunk] <= ACCURACY_MM).all(axis=1)
     print(f"\n{sex} mannequin, {bodies} ANSUR II {sex} subjects (seed {seed}), all 21 keys: "
           f"fit {elapsed:.2f} s, best of {repeats} ({max(times):.2f} s the slowest; "
           f"{1000 * elapsed / bodies:.2f} ms a body; analysis once {analysis:.2f} s), "
           f"{f.iterations} iterations; {ok.sum()} bodies "
-          f"({100 * ok.mean():.1f} %) within {ACCURACY_MM} mm on every key")
+          f"({100 * ok.mean():.1f} %) within {ACCURACY_MM} mm on every key, {ok_but.sum()} "
+          f"({100 * ok_but.mean():.1f} %) on every key but the crotch curves")
+    why = Counter((k, w.split(":")[0] if w.startswith("contradictory") else
+                   w.split(" (at their bounds")[0]) for body in f.why for k, w in body.items())
+    print("missed keys (bodies), why: " + "; ".join(
+        f"{k} {n}, {w}" for (k, w), n in sorted(why.items(), key=lambda kv: -kv[1])))
     print(f"{'key':<18} {'max':>9} {'p95':>9}   {'max (reached)':>13} {'p95 (reached)':>13}")
     for j, k in enumerate(KEYS):
         e, r = err[:, j], err[ok, j]
