@@ -5,7 +5,8 @@ with best_effort, and the error of every key is measured afresh on the deformed 
 II has no knee girth or scye depth; so that all 21 keys are targets, each subject's knee girth
 is the template's scaled by the mean of their calf and thigh ratios to the template, and
 their scye length the template's scaled by their back length's ratio. The crotch curves and
-the chest width are mapped to the template as ratios to the survey's mean (`to_template`).
+the chest width are mapped to the template as ratios to the survey's mean (the curves: of
+what they add to the crotch-to-waist rise; `to_template`).
 
     .venv/bin/python benchmarks/bench_fit.py [--bodies 1000] [--seed 0] [--sex female male]
         [--repeats 3]

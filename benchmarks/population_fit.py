@@ -9,7 +9,8 @@ template's Table-1 proxies on the deformed mesh). Prints, per key the survey has
 mean and SD beside the measured bodies', and whether they meet the goal (mean within 1%, SD
 within 10%); the plot draws the measured bodies' histograms over the survey's distribution.
 The relative keys (crotch curves, chest width) go to the template and back as ratios to the
-survey's mean (`to_template`, `from_template`) and are compared in the survey's terms.
+survey's mean (the curves: of their excess over the rise; `to_template`, `from_template`)
+and are compared in the survey's terms.
 """
 
 from __future__ import annotations

@@ -16,8 +16,8 @@ have no ANSUR II variable — knee_girth and scye_length — so `ansur2` samples
 a fitted body keeps them as its other measurements make them. The crotch curves and the chest
 width measure their variables otherwise than ANSUR did (`Landmark.relative`): samples and
 subjects keep the survey's values, and `to_template` turns them into a template's targets as
-ratios to the survey's mean. Weight is sampled alongside
-(`weight_kg`) for reports (stature is body_height).
+ratios to the survey's mean (the curves: of what they add to the crotch-to-waist rise).
+Weight is sampled alongside (`weight_kg`) for reports (stature is body_height).
 
 `table2` — the paper's Table 2 (ANSUR 1988 women), as the paper uses it: independent normals
 per key, truncated to the table's [min, max]. Its caption says centimetres, but its figures are
@@ -158,6 +158,12 @@ def relative_keys() -> set[str]:
     return {lm.key for lm in LANDMARKS if lm.relative}
 
 
+# The crotch curves: ANSUR II taped the whole crotch length and its posterior part (the front
+# part is their difference), each spanning the crotch-to-waist rise that these heights set.
+CROTCH = ("front_lower_torso", "back_lower_torso")
+RISE = ("waist_height", "inside_leg")
+
+
 def to_template(values: dict, template: dict[str, float], means: dict[str, float]) -> dict:
     """A survey's measurements {key: mm (or (n,) mm)} -> targets for a template whose own
     measurements are `template` {key: mm}.
@@ -167,16 +173,57 @@ def to_template(values: dict, template: dict[str, float], means: dict[str, float
     template's value times the person's ratio to the survey's mean (`means`, `survey_means`):
     the survey's typical person keeps the template's shape there, and the spread is the
     survey's. The other keys pass through. `from_template` inverts it.
+
+    The crotch curves, given with both heights of the rise (waist_height, inside_leg), are
+    mapped by what ANSUR II taped and by what the other keys leave open: a curve is the rise
+    it spans, which the heights set, plus what the belly and seat add. So the whole crotch
+    length's excess over twice the rise, and the back curve's over the rise, go to the
+    template as ratios to the survey's mean excesses, and the front target is the difference.
+    (As ratios of the curves themselves, the rise was scaled too, and the front, a difference
+    of two tapes, kept that difference's spread: 115 of ANSUR II's 4,082 men and 20 of its
+    1,986 women were then given a curve shorter than their rise, which no body has; now 4 men.)
     """
     rel = relative_keys()
-    return {k: _scaled(v, template[k] / means[k]) if k in rel else v for k, v in values.items()}
+    out = {k: _scaled(v, template[k] / means[k]) if k in rel else v for k, v in values.items()}
+    if all(k in values for k in CROTCH + RISE):
+        whole, back = _excess_ratios(template, means)
+        rise = np.asarray(values["waist_height"]) - np.asarray(values["inside_leg"])
+        f, b = (np.asarray(values[k], dtype=np.float64) for k in CROTCH)
+        out["back_lower_torso"] = _plain(rise + back * (b - rise))
+        out["front_lower_torso"] = _plain(2 * rise + whole * (f + b - 2 * rise)
+                                          - out["back_lower_torso"])
+    return out
 
 
 def from_template(values: dict, template: dict[str, float], means: dict[str, float]) -> dict:
     """A template's measurements {key: mm} -> the survey's terms (inverse of `to_template`):
     what to compare with the survey, such as its percentiles."""
     rel = relative_keys()
-    return {k: _scaled(v, means[k] / template[k]) if k in rel else v for k, v in values.items()}
+    out = {k: _scaled(v, means[k] / template[k]) if k in rel else v for k, v in values.items()}
+    if all(k in values for k in CROTCH + RISE):
+        whole, back = _excess_ratios(template, means)
+        rise = np.asarray(values["waist_height"]) - np.asarray(values["inside_leg"])
+        f, b = (np.asarray(values[k], dtype=np.float64) for k in CROTCH)
+        out["back_lower_torso"] = _plain(rise + (b - rise) / back)
+        out["front_lower_torso"] = _plain(2 * rise + (f + b - 2 * rise) / whole
+                                          - out["back_lower_torso"])
+    return out
+
+
+def _excess_ratios(template: dict[str, float], means: dict[str, float]) -> tuple[float, float]:
+    """The template's excess over the rise against the survey's mean, of the whole crotch
+    length (over twice the rise) and of the back curve."""
+    def excesses(m: dict[str, float]) -> tuple[float, float]:
+        rise = m["waist_height"] - m["inside_leg"]
+        return (m["front_lower_torso"] + m["back_lower_torso"] - 2 * rise,
+                m["back_lower_torso"] - rise)
+
+    (tw, tb), (mw, mb) = excesses(template), excesses(means)
+    return tw / mw, tb / mb
+
+
+def _plain(a: np.ndarray):
+    return float(a) if np.ndim(a) == 0 else a
 
 
 def _scaled(v, factor: float):

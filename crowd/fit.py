@@ -33,21 +33,21 @@ set together), unless best_effort, which returns the nearest bodies found with t
 residuals instead (aiming at what the bounds allow, so one impossible key does not drag the
 rest of the body along).
 
-What the mannequins cannot reach: the crotch curves against the crotch-to-waist rise
-(waist_height - inside_leg). A curve from the waist down to the crotch's lowest point, where
-the front and back curves split, is at least as long as the rise; on these mannequins the
-front one stays some 10 mm longer still, as it crosses the belly (flat at the belly's bound)
-and the front of the seat between the legs. ANSUR II's crotch point is not that lowest point:
-its front crotch length is shorter than the rise for 5.1% of the men and 0.6% of the women.
-As the templates get them (`crowd.anthropometry.to_template`), 115 of the 4,082 men and 20 of
-the 1,986 women ask for a front or back curve no longer than the rise, which fit() refuses as
-contradictory without best_effort; of the 122 men and 44 women who ask for one within 10 mm
-of it, 78 and 9 are out of reach; 7 of each ask for a rise shorter than the pelvis bone's
-bound allows (under 0.68 of the template's). Where keys cannot all be met, the compromise is
-the nearest body in mm with the crotch curves weighted a tenth (COMPROMISE_WEIGHT), so those
-bodies keep their heights and girths and the curves take the miss: the mannequins reach
-every key within 1 mm for 98.2% of all ANSUR II women and 95.1% of the men, and every key but
-the crotch curves for 99.6% and 99.9%. `Fit.why` says, per body and key missed, why.
+What the mannequins cannot reach: a crotch curve from the waist down to the crotch's lowest
+point, where the front and back curves split, is at least as long as the crotch-to-waist
+rise (waist_height - inside_leg), and on these mannequins the front one stays some 10 mm
+longer still, as it crosses the belly (flat at the belly's bound) and the front of the seat
+between the legs. ANSUR II's crotch point is not that lowest point: its front crotch length
+is shorter than the rise for 5.1% of the men and 0.6% of the women. As the templates get them
+(`crowd.anthropometry.to_template`, which keeps each person's rise and scales what the belly
+and seat add to it), 4 of ANSUR II's 4,082 men still ask for a front curve shorter than the
+rise, which fit() refuses as contradictory without best_effort, and 12 more for one too close
+to it; 8 men and 7 women ask for a rise shorter than the pelvis bone's bound allows (under
+0.68 of the template's). Where keys cannot all be met, the compromise is the nearest body in
+mm with the crotch curves weighted a tenth (COMPROMISE_WEIGHT), so those bodies keep their
+heights and girths and the curves take the miss, except where the rise itself is out of
+reach. The mannequins reach every key within 1 mm for 1,979 of the 1,986 ANSUR II women and
+4,058 of the 4,082 men. `Fit.why` says, per body and key missed, why.
 """
 
 from __future__ import annotations

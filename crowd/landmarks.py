@@ -49,9 +49,10 @@ split the curve 44-56% of the way back where ANSUR's means split it 55-57%). The
 the full breadth of the chest's section, where ANSUR's caliper, with the arms hanging, stops
 short of it (the survey's mean breadth, depth and girth fit no convex section: the girth is
 92-98% of the perimeter of their rectangle; the mannequins read 2.9-4.6 SD wide). Survey
-values become a template's targets there as ratios to the survey's mean
-(`crowd.anthropometry.to_template`), so that fitting a typical person keeps the template's
-seat and chest, instead of doubling the one and making the other narrow and deep.
+values become a template's targets there as ratios to the survey's mean (for the crotch
+curves, of what they add to the crotch-to-waist rise; `crowd.anthropometry.to_template`), so
+that fitting a typical person keeps the template's seat and chest, instead of doubling the
+one and making the other narrow and deep.
 
 Levels and offsets scale with the body (fractions of stature or of bones), so a template
 scaled by k is sliced at the scaled places and measures exactly k times as much.

@@ -545,7 +545,8 @@ class Landmark:
     definition : how it is measured here, in one line.
     relative : the landmark measures what `ansur2` is, but not as ANSUR measured it, by an
         amount the mesh cannot tell (`crowd.landmarks`): survey values become a template's
-        targets as ratios to the survey's mean (`crowd.anthropometry.to_template`).
+        targets as ratios to the survey's mean (the crotch curves: of their excess over the
+        rise; `crowd.anthropometry.to_template`).
     """
 
     key: str

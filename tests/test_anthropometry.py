@@ -126,21 +126,54 @@ def test_shipped_model_is_numbers_only():
 
 
 def test_relative_keys_go_to_a_template_as_ratios_to_the_survey_mean():
-    """The crotch curves and the chest width: the survey's mean person gets the template's own
-    value, others the same ratio to it; every other key passes through; and back again."""
+    """The chest width: the survey's mean person gets the template's own value, others the
+    same ratio to it; every other key passes through; and back again. The crotch curves alone,
+    without the rise's heights, go the same way."""
     assert relative_keys() == {"front_lower_torso", "back_lower_torso", "chest_width"}
     means = survey_means("male")
     template = {k: 0.8 * v for k, v in means.items()}
-    people = {k: np.array([v, 1.1 * v]) for k, v in means.items()}
+    crotch = ("front_lower_torso", "back_lower_torso")
+    people = {k: np.array([v, 1.1 * v]) for k, v in means.items()
+              if k not in ("waist_height", "inside_leg")}
     got = to_template(people, template, means)
-    for k in means:
+    for k in people:
         want = template[k] * np.array([1.0, 1.1]) if k in relative_keys() else people[k]
         np.testing.assert_allclose(got[k], want, rtol=1e-12)
     back = from_template(got, template, means)
-    for k in means:
+    for k in people:
         np.testing.assert_allclose(back[k], people[k], rtol=1e-12)
     one = to_template({"back_lower_torso": 300.0, "waist_girth": 800.0}, template, means)
     assert isinstance(one["back_lower_torso"], float) and one["waist_girth"] == 800.0
+    assert set(crotch) <= relative_keys()
+
+
+def test_crotch_curves_keep_their_rise_and_scale_what_the_seat_adds():
+    """With the rise's heights given, a crotch curve's target is the person's rise plus what
+    the belly and seat add, scaled as the template's is to the survey's mean: the back curve's
+    excess over the rise and the whole curve's over twice the rise. The survey's mean person
+    gets the template's curves (on a template with the survey's rise); and back again."""
+    means = survey_means("female")
+    template = dict(means, front_lower_torso=300.0, back_lower_torso=240.0)
+    rise0 = means["waist_height"] - means["inside_leg"]
+    mean_person = to_template(means, template, means)
+    assert mean_person["front_lower_torso"] == pytest.approx(300.0, abs=1e-9)
+    assert mean_person["back_lower_torso"] == pytest.approx(240.0, abs=1e-9)
+    rng = np.random.default_rng(3)
+    people = {k: v * rng.uniform(0.9, 1.1, 50) for k, v in means.items()}
+    got = to_template(people, template, means)
+    rise = people["waist_height"] - people["inside_leg"]
+    f, b = means["front_lower_torso"], means["back_lower_torso"]
+    for excess, scale in (
+            (lambda d: d["back_lower_torso"] - rise, (240.0 - rise0) / (b - rise0)),
+            (lambda d: d["front_lower_torso"] + d["back_lower_torso"] - 2 * rise,
+             (540.0 - 2 * rise0) / (f + b - 2 * rise0))):
+        np.testing.assert_allclose(excess(got), scale * excess(people), rtol=1e-12)
+    back = from_template(got, template, means)
+    for k in people:
+        np.testing.assert_allclose(back[k], people[k], rtol=1e-12)
+
+
+def test_survey_means_sources():
     assert survey_means("female", "table2")["back_lower_torso"] == TABLE2["back_lower_torso"][3]
     with pytest.raises(PopulationError, match="source must be one of"):
         survey_means("male", "caesar")

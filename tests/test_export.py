@@ -162,13 +162,21 @@ def test_an_ansur_subject_as_targets(template, female, tmp_path, capsys, monkeyp
     meas = doc["measurements"]
     assert meas["body_height"]["target"] == survey.columns["stature"][0]
     assert "survey" not in meas["body_height"]
-    # The back crotch curve goes to the template as a ratio to the survey's mean; the report
-    # keeps the subject's own posterior crotch length beside it.
+    # The back crotch curve goes to the template as the subject's rise plus their excess over
+    # it in proportion to the survey's mean excess; the report keeps the subject's own
+    # posterior crotch length beside it.
     own = survey.columns["crotchlengthposterioromphalion"][0]
     assert meas["back_lower_torso"]["survey"] == own
-    base = female[1].measurer.values[KEYS.index("back_lower_torso")]
-    mean = anthropometry.survey_means("female")["back_lower_torso"]
-    assert meas["back_lower_torso"]["target"] == pytest.approx(base * own / mean, abs=1e-3)
+    base = female[1].measurer.as_dict(female[1].measurer.values)
+    mean = anthropometry.survey_means("female")
+
+    def rise(m):
+        return m["waist_height"] - m["inside_leg"]
+
+    theirs = survey.columns["waistheightomphalion"][0] - survey.columns["crotchheight"][0]
+    want = theirs + (base["back_lower_torso"] - rise(base)) / (
+        mean["back_lower_torso"] - rise(mean)) * (own - theirs)
+    assert meas["back_lower_torso"]["target"] == pytest.approx(want, abs=1e-3)
     assert main(["fit", str(template), "--targets", "ansur2:female:nobody", "--out",
                  str(out)]) == 2
     assert "no subject with SubjectId 'nobody'" in capsys.readouterr().err

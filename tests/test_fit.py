@@ -34,12 +34,11 @@ ANSUR = SHARED / "data" / "ansur2"
 needs_ansur = pytest.mark.skipif(not ANSUR.is_dir(),
                                  reason="../shared/data/ansur2 not present (ANSUR II CSVs)")
 # Share of ANSUR II subjects whose 19 measurements, mapped to the template (`to_template`),
-# the mannequins reach within 1 mm: over 1,000 random subjects 98.6% of the women and 95.5% of
-# the men (60 here: 96.7% and 96.7%). Most men left ask for a front crotch curve the
-# mannequin's lower torso cannot make, 2.7% of them even one shorter than the crotch-to-waist
-# rise; their bodies meet the other keys and miss the curve (crowd.fit's docstring,
-# benchmarks/RESULTS.md).
-REACH = {"female": 0.95, "male": 0.93}
+# the mannequins reach within 1 mm: over 1,000 random subjects 99.7% of the women and 99.4% of
+# the men (60 here: 98.3% and 98.3%). Those left have a crotch-to-waist rise shorter than the
+# pelvis bone's bound allows, or (men) a front crotch curve the mannequin's lower torso cannot
+# make (crowd.fit's docstring, benchmarks/RESULTS.md).
+REACH = {"female": 0.96, "male": 0.96}
 SUBJECTS = 60
 
 
@@ -75,23 +74,21 @@ def test_ansur_subjects_measure_their_targets_on_the_deformed_mesh(models, sex):
 
 
 @needs_ansur
-def test_crotch_curves_give_way_where_the_survey_contradicts_the_rise(models):
-    """ANSUR II men whose front crotch length is shorter than their crotch-to-waist rise (as
-    mapped to the template): best effort keeps every other key within 1 mm (their rise is not
-    so short that the pelvis bone stops at its bound) and says why the curve is off."""
+def test_crotch_curves_give_way_where_they_contradict_the_rise(models):
+    """ANSUR II men asked for a front crotch curve 10 mm shorter than their crotch-to-waist
+    rise, which no body has: best effort keeps every other key within 1 mm and says why the
+    curve is off (the old compromise, in log measurements, missed other keys by up to 34 mm)."""
     model = models["male"]
     real = survey_keys(ansur2_survey("male"), weight=False)
-    t = to_template(real, model.measurer.as_dict(model.measurer.values), survey_means("male"))
-    rise = t["waist_height"] - t["inside_leg"]
-    base = model.measurer.as_dict(model.measurer.values)
-    pick = np.nonzero((t["front_lower_torso"] < rise - 5.0)
-                      & (rise > 0.8 * (base["waist_height"] - base["inside_leg"])))[0][:6]
-    assert pick.size == 6
-    f = fit(model, {k: v[pick] for k, v in t.items()}, best_effort=True)
+    pick = np.random.default_rng(7).choice(len(real["body_height"]), 6, replace=False)
+    t = to_template({k: v[pick] for k, v in real.items()},
+                    model.measurer.as_dict(model.measurer.values), survey_means("male"))
+    t["front_lower_torso"] = t["waist_height"] - t["inside_leg"] - 10.0
+    f = fit(model, t, best_effort=True)
     front = KEYS.index("front_lower_torso")
     others = [j for j, k in enumerate(KEYS) if k not in ("front_lower_torso", "back_lower_torso")]
     assert np.abs(f.residual[:, others]).max() <= ACCURACY_MM
-    assert (f.residual[:, front] > 5.0).all()
+    assert (f.residual[:, front] > 10.0).all()
     assert all("front crotch curve spans at least the rise" in w["front_lower_torso"]
                for w in f.why)
 
