@@ -185,14 +185,7 @@ def to_template(values: dict, template: dict[str, float], means: dict[str, float
     """
     rel = relative_keys()
     out = {k: _scaled(v, template[k] / means[k]) if k in rel else v for k, v in values.items()}
-    if all(k in values for k in CROTCH + RISE):
-        whole, back = _excess_ratios(template, means)
-        rise = np.asarray(values["waist_height"]) - np.asarray(values["inside_leg"])
-        f, b = (np.asarray(values[k], dtype=np.float64) for k in CROTCH)
-        out["back_lower_torso"] = _plain(rise + back * (b - rise))
-        out["front_lower_torso"] = _plain(2 * rise + whole * (f + b - 2 * rise)
-                                          - out["back_lower_torso"])
-    return out
+    return out | _crotch(values, template, means)
 
 
 def from_template(values: dict, template: dict[str, float], means: dict[str, float]) -> dict:
@@ -200,26 +193,28 @@ def from_template(values: dict, template: dict[str, float], means: dict[str, flo
     what to compare with the survey, such as its percentiles."""
     rel = relative_keys()
     out = {k: _scaled(v, means[k] / template[k]) if k in rel else v for k, v in values.items()}
-    if all(k in values for k in CROTCH + RISE):
-        whole, back = _excess_ratios(template, means)
-        rise = np.asarray(values["waist_height"]) - np.asarray(values["inside_leg"])
-        f, b = (np.asarray(values[k], dtype=np.float64) for k in CROTCH)
-        out["back_lower_torso"] = _plain(rise + (b - rise) / back)
-        out["front_lower_torso"] = _plain(2 * rise + (f + b - 2 * rise) / whole
-                                          - out["back_lower_torso"])
-    return out
+    return out | _crotch(values, means, template)
 
 
-def _excess_ratios(template: dict[str, float], means: dict[str, float]) -> tuple[float, float]:
-    """The template's excess over the rise against the survey's mean, of the whole crotch
-    length (over twice the rise) and of the back curve."""
-    def excesses(m: dict[str, float]) -> tuple[float, float]:
-        rise = m["waist_height"] - m["inside_leg"]
-        return (m["front_lower_torso"] + m["back_lower_torso"] - 2 * rise,
-                m["back_lower_torso"] - rise)
+def _crotch(values: dict, to: dict[str, float], frm: dict[str, float]) -> dict:
+    """The crotch curves of `values` mapped from the measurements `frm` stands for to those of
+    `to` (`to_template`: from the survey's means to the template's): the whole crotch length's
+    excess over twice the rise and the back curve's over the rise scaled as `to`'s are to
+    `frm`'s, the rise kept. {} unless both curves and both heights of the rise are given."""
+    if not all(k in values for k in CROTCH + RISE):
+        return {}
 
-    (tw, tb), (mw, mb) = excesses(template), excesses(means)
-    return tw / mw, tb / mb
+    def excesses(m: dict) -> tuple:
+        rise = np.asarray(m["waist_height"]) - np.asarray(m["inside_leg"])
+        f, b = (np.asarray(m[k], dtype=np.float64) for k in CROTCH)
+        return rise, f + b - 2 * rise, b - rise
+
+    rise, whole, back = excesses(values)
+    _, to_whole, to_back = excesses(to)
+    _, frm_whole, frm_back = excesses(frm)
+    back_lower = rise + back * to_back / frm_back
+    return {"back_lower_torso": _plain(back_lower),
+            "front_lower_torso": _plain(2 * rise + whole * to_whole / frm_whole - back_lower)}
 
 
 def _plain(a: np.ndarray):
