@@ -14,8 +14,8 @@ what they add to the crotch-to-waist rise; `to_template`).
 Prints the fit time, the best of --repeats fits of the same bodies (the template's analysis,
 done once, is timed apart), how many bodies reached every key within 1 mm (and every key but
 the crotch curves), per key the max and 95th-percentile |error| over all bodies and over the
-ones reached, and why keys were missed (`Fit.why`: a contradiction, the key's multiplier at
-its bound, or neither).
+ones reached, and why keys were missed (`Fit.why`: a contradiction, a multiplier needed
+outside its bounds or held at one, or neither).
 """
 
 from __future__ import annotations

@@ -254,11 +254,13 @@ def _check_consistent(target: np.ndarray, requested: np.ndarray) -> None:
                            f"({_bodies(bad)}): {why}", list(keys))
 
 
-def _reasons(target: np.ndarray, params: np.ndarray, residual: np.ndarray
-             ) -> list[dict[str, str]]:
+def _reasons(target: np.ndarray, params: np.ndarray, residual: np.ndarray, need: np.ndarray,
+             out_of_range: np.ndarray) -> list[dict[str, str]]:
     """Per body, {key: why} for each key off its target by more than ACCURACY_MM: the
-    contradiction it is part of, else its own multiplier held at a bound, else that it cannot
-    be met together with the other targets (naming the body's multipliers at their bounds)."""
+    contradiction it is part of, else the multiplier it needs to first order (need, (N, 21))
+    outside its bounds (out_of_range, (N, 21) bool), else its own multiplier held at a bound,
+    else that it cannot be met together with the other targets (naming the body's multipliers
+    at their bounds)."""
     miss = np.abs(residual) > ACCURACY_MM
     out: list[dict[str, str]] = [{} for _ in range(miss.shape[0])]
     rows = np.nonzero(miss.any(axis=1))[0]
@@ -274,6 +276,9 @@ def _reasons(target: np.ndarray, params: np.ndarray, residual: np.ndarray
             k = KEYS[j]
             why = next((f"contradictory targets {', '.join(keys)}: {text}"
                         for keys, bad, text in rules if bad[n] and k in keys), None)
+            if why is None and out_of_range[i, j]:
+                why = (f"needs its multiplier ({KEY_PARAM[k]}) near {need[i, j]:.3g} (to first "
+                       f"order), outside [{_BOUNDS[0, j]:g}, {_BOUNDS[1, j]:g}]")
             if why is None and (low[n, j] or high[n, j]):
                 why = (f"its multiplier ({KEY_PARAM[k]}) is held at its bound "
                        f"{_BOUNDS[0 if low[n, j] else 1, j]:g}")
@@ -589,7 +594,7 @@ def fit(template_or_model: Template | BodyModel, targets: Mapping[str, object],
     aim = np.where(out.any(axis=1, keepdims=True), reachable, target)
     params, achieved, it = _solve(model, aim, tol, max_iterations)
     residual = achieved - target
-    why = _reasons(target, params, residual)
+    why = _reasons(target, params, residual, need, out)
     converged = np.array([not w for w in why])
     if not best_effort and not converged.all():
         miss = np.abs(residual) > ACCURACY_MM

@@ -2,6 +2,8 @@
 mesh measured afresh, subsets of keys holding the others, every key movable, the solver
 vectorised, bad and contradictory targets named, best effort."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -217,6 +219,8 @@ def test_a_multiplier_outside_its_range_is_named(models):
     assert e.value.keys == ("waist_girth",)
     f = fit(model, {"waist_girth": 50000.0}, best_effort=True)
     assert not f.converged[0]
+    assert re.fullmatch(r"needs its multiplier \(waist_girth\) near \S+ \(to first order\), "
+                        r"outside \[0\.1, 10\]", f.why[0]["waist_girth"])
     assert np.argmax(f.params[0]) == PARAM_ID[KEY_PARAM["waist_girth"]]
     assert ((f.params >= 0.1) & (f.params <= 10.0)).all()
     assert f.residual[0, KEYS.index("waist_girth")] < -ACCURACY_MM
