@@ -218,12 +218,12 @@ def _crotch(values: dict, to: dict[str, float], frm: dict[str, float]) -> dict:
 
 
 def _plain(a: np.ndarray):
+    """A 0-d result as a float (one person's value), an array as it is."""
     return float(a) if np.ndim(a) == 0 else a
 
 
 def _scaled(v, factor: float):
-    out = np.asarray(v, dtype=np.float64) * factor
-    return float(out) if out.ndim == 0 else out
+    return _plain(np.asarray(v, dtype=np.float64) * factor)
 
 
 def ansur_expression(key: str) -> str | None:

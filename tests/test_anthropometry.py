@@ -132,7 +132,6 @@ def test_relative_keys_go_to_a_template_as_ratios_to_the_survey_mean():
     assert relative_keys() == {"front_lower_torso", "back_lower_torso", "chest_width"}
     means = survey_means("male")
     template = {k: 0.8 * v for k, v in means.items()}
-    crotch = ("front_lower_torso", "back_lower_torso")
     people = {k: np.array([v, 1.1 * v]) for k, v in means.items()
               if k not in ("waist_height", "inside_leg")}
     got = to_template(people, template, means)
@@ -144,7 +143,6 @@ def test_relative_keys_go_to_a_template_as_ratios_to_the_survey_mean():
         np.testing.assert_allclose(back[k], people[k], rtol=1e-12)
     one = to_template({"back_lower_torso": 300.0, "waist_girth": 800.0}, template, means)
     assert isinstance(one["back_lower_torso"], float) and one["waist_girth"] == 800.0
-    assert set(crotch) <= relative_keys()
 
 
 def test_crotch_curves_keep_their_rise_and_scale_what_the_seat_adds():
