@@ -65,9 +65,12 @@ def run(sex: str, bodies: int, seed: int, repeats: int) -> None:
         f = fit(model, targets, best_effort=True)
         times.append(time.perf_counter() - t0)
     elapsed = min(times)
-    measured = np.concatenate([
-        model.measurer.measure(deform(model, f.params[lo:lo + CHUNK], normals=False).positions)
-        for lo in range(0, bodies, CHUNK)])
+    def measure(params: np.ndarray) -> np.ndarray:
+        b = deform(model, params, normals=False)
+        return model.measurer.measure(b.positions, b.joints)
+
+    measured = np.concatenate([measure(f.params[lo:lo + CHUNK])
+                               for lo in range(0, bodies, CHUNK)])
     err = np.abs(measured - f.target)
     ok = (err <= ACCURACY_MM).all(axis=1)
     trunk = [j for j, k in enumerate(KEYS) if k not in CURVES]

@@ -63,7 +63,7 @@ def main() -> None:
         measured = np.zeros((args.count, len(KEYS)))
         for lo in range(0, args.count, CHUNK):
             bodies = deform(model, result.params[lo:lo + CHUNK], normals=False)
-            measured[lo:lo + CHUNK] = model.measurer.measure(bodies.positions)
+            measured[lo:lo + CHUNK] = model.measurer.measure(bodies.positions, bodies.joints)
         back = from_template({k: measured[:, j] for j, k in enumerate(KEYS)}, own, means)
         measured = np.stack([back[k] for k in KEYS], axis=1)
         survey = models[sex]

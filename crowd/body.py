@@ -1,10 +1,11 @@
 """Body parameters and the size deformation of a template (paper §3.3-3.4): the numpy reference.
 
 A body is 21 multipliers (`PARAMS`, 1 = the template), one per Table-1 measurement
-(`KEY_PARAM`): nine bone-length factors and twelve girth/shape factors. `deform` turns
-(N, 21) parameters into N deformed bind poses (positions, analytic normals) and N adapted
-skeletons (node rest translations, inverse bind matrices), so that linear blend skinning with
-the template's own clip rotations plays the animation on each new body.
+(`KEY_PARAM`): eight bone-length factors, the crotch depth and twelve girth/shape
+factors. `deform` turns (N, 21) parameters into N deformed bind poses (positions, analytic
+normals) and N adapted skeletons (node rest translations, inverse bind matrices), so that
+linear blend skinning with the template's own clip rotations plays the animation on each new
+body.
 
 The deformation of a vertex is a closed-form function of a little data computed once per
 template (`BodyModel`: per vertex up to four deformation bones, their weights and the weights'
@@ -43,6 +44,12 @@ beta_c = S(x_root / (ROOT_BLEND l_root)) W'_c / W_c, W'_c the weight on the limb
 its girdle (the clavicle; all of a leg's),
 
     L_c(p) = (1 - beta_c) L_torso(p) + beta_c r_c + sum_{j in c} k_j s_j(x_j) e_j   (limbs)
+
+The legs' roots also climb the trunk: r_c of each leg moves up by (D - 1) CROTCH_CLIMB d0, D
+the crotch depth and d0 the template's hip joints' height above the crotch
+(`BodyModel.crotch_depth`), so the skeleton's legs, and their skin away from the root, rise
+against the trunk, and the floor shift then lowers the trunk onto them: the hip joints end
+higher above the crotch, which with the skeleton's waist sets the crotch-to-waist rise.
 
 The trunk's weight W_T (below) also takes an arm's skin round the armpit: its weight on the
 arm's bones past the girdle times 1 - S(x_u / (ARMPIT_BLEND l_u)), x_u and l_u along and the
@@ -134,7 +141,7 @@ from .transforms import trs_matrix
 # One multiplier per body parameter, 1 = the template. Lengths scale bones (both sides alike:
 # Table 1 measures the right side and the body stays symmetric); girths scale profiles.
 PARAMS = (
-    "calf_length", "thigh_length", "pelvis_length", "spine_length", "upper_spine_length",
+    "calf_length", "thigh_length", "crotch_depth", "spine_length", "upper_spine_length",
     "neck_length", "clavicle_length", "upper_arm_length", "forearm_length",
     "ankle_girth", "calf_girth", "knee_girth", "thigh_girth", "wrist_girth",
     "upper_arm_girth", "hip_girth", "waist_girth", "chest_depth", "chest_breadth",
@@ -151,16 +158,17 @@ KEY_PARAM = {
     "back_lower_torso": "buttock_depth", "chest_girth": "chest_depth",
     "back_width": "clavicle_length", "chest_width": "chest_breadth",
     "inside_leg": "calf_length", "waist_knee_length": "thigh_length",
-    "waist_height": "pelvis_length", "back_length": "spine_length",
+    "waist_height": "crotch_depth", "back_length": "spine_length",
     "upper_arm_length": "upper_arm_length", "forearm_length": "forearm_length",
     "scye_length": "upper_spine_length", "body_height": "neck_length",
 }
 PARAM_KEY = {p: k for k, p in KEY_PARAM.items()}
 assert sorted(KEY_PARAM) == sorted(KEYS) and sorted(PARAM_KEY) == sorted(PARAMS)
 
-# Bones each length parameter scales ('spine' is spine_1 .. spine_n-1, 'upper_spine' spine_n).
+# Bones each length parameter scales ('spine' is spine_1 .. spine_n-1, 'upper_spine' spine_n;
+# the pelvis bone, from the pelvis joint up to spine_1, is the spine's too).
 LENGTH_ROLES = {"calf_length": ("calf_l", "calf_r"), "thigh_length": ("thigh_l", "thigh_r"),
-                "pelvis_length": ("pelvis",), "spine_length": ("spine",),
+                "spine_length": ("pelvis", "spine"),
                 "upper_spine_length": ("upper_spine",), "neck_length": ("neck",),
                 "clavicle_length": ("clavicle_l", "clavicle_r"),
                 "upper_arm_length": ("upper_arm_l", "upper_arm_r"),
@@ -174,6 +182,20 @@ LEG_KNOTS = (("hip", None), ("thigh_girth", "thigh_girth"), ("knee_girth", "knee
              ("calf_girth", "calf_girth"), ("ankle_girth", "ankle_girth"), ("ankle", None))
 ARM_KNOTS = (("shoulder", None), ("upper_arm_girth", "upper_arm_girth"),
              ("wrist_girth", "wrist_girth"))
+# Landmarks whose slice a rule places anew on every body (the calf's maximum and the ankle's
+# minimum over a range, the thigh a fraction of stature below the crotch) hold their
+# multiplier over a plateau this half-width round the template's slice (chain units: a bone
+# is 1): there the girth is the template's times the multiplier wherever the rule lands, so
+# a flat minimum stays where it was (on a single knot, the profile's curvature round it moved
+# the ankle's minimum to the end of its range).
+LIMB_PLATEAU = {"thigh_girth": 0.08, "calf_girth": 0.08, "ankle_girth": 0.08}
+# The crotch depth multiplier D lifts the legs' roots up the trunk by (D - 1) CROTCH_CLIMB
+# times the template's crotch depth, so the hip joints end (2 D - 1) times as high above the
+# crotch as the template's: with the waist taken from the skeleton, this sets the rise from
+# the crotch to the waist apart from the trunk's length. The skeleton's waist is ANSUR II's
+# omphalion within 19-21 mm (SD), so a body fitted to a survey's omphalion may need its hip
+# joints anywhere from below the crotch to three times as high.
+CROTCH_CLIMB = 2.0
 # Trunk profiles: (knot, lateral parameter, depth parameter); None holds 1.
 TRUNK_KNOTS = (("thigh", None, None), ("hip", "hip_girth", "hip_girth"),
                ("waist", "waist_girth", "waist_girth"),
@@ -413,6 +435,8 @@ class BodyModel:
         joint; node_world (M, 4, 4): bind-pose world matrices of all nodes.
     feet (2,) int64 foot bones; sole (2,): each foot's lowest height along up; floor: the
         lower of the two; hips (2,) int64 thigh bones (leg ratio).
+    crotch_depth: the hip joints' height above the crotch point (at least a tenth of the
+        crotch-to-waist rise), metres: the crotch depth multiplier's unit.
     measurer: the template's Table-1 proxies (`crowd.landmarks.analyse`).
     notes: what the template cannot do (a parameter without a bone), for reports.
     """
@@ -457,6 +481,7 @@ class BodyModel:
     sole: np.ndarray
     floor: float
     hips: np.ndarray
+    crotch_depth: float
     notes: tuple[str, ...] = ()
     cache: dict = field(default_factory=dict, repr=False)  # bases, fit's Jacobian; derived
 
@@ -630,12 +655,10 @@ def _weight_gradients(positions: np.ndarray, triangles: np.ndarray, rep: np.ndar
 
 
 def _proxy_points(m: Measurer, positions: np.ndarray) -> np.ndarray:
-    """(P, 3) the measurer's proxy points (edge points, then cut points) on positions (V, 3),
-    as `crowd.measure` defines them."""
+    """(P, 3) the measurer's proxy points on positions (V, 3), as `crowd.measure` defines
+    them."""
     x = positions[m.vertices]
-    e = x[m.edge_ij[:, 0]] + m.edge_r[:, None] * (x[m.edge_ij[:, 1]] - x[m.edge_ij[:, 0]])
-    c = e[m.cut_ab[:, 0]] + m.cut_s[:, None] * (e[m.cut_ab[:, 1]] - e[m.cut_ab[:, 0]])
-    return np.concatenate([e, c])
+    return x[m.edge_ij[:, 0]] + m.edge_r[:, None] * (x[m.edge_ij[:, 1]] - x[m.edge_ij[:, 0]])
 
 
 def _knots(values: list[tuple[str, float]], gap: float, name: str) -> np.ndarray:
@@ -705,10 +728,9 @@ def build_model(template: Template, rig: Rig | None = None,
 
     # Limb girth profiles: chain coordinates, knots placed on the right side's slices.
     pts = _proxy_points(m, p)
-    prog = dict(zip(m.keys, m.programs, strict=True))
 
     def centroid(key: str) -> np.ndarray:
-        return pts[prog[key].points].mean(axis=0)
+        return pts[m.home_points(key)].mean(axis=0)
 
     bone_limb = np.full(nb, -1, dtype=np.int64)
     bone_rframe = np.arange(nb, dtype=np.int64)
@@ -733,7 +755,11 @@ def build_model(template: Template, rig: Rig | None = None,
         ta = float((point - pos[a]) @ axis[a]) / length[a]
         return ta if ta <= 1.0 else 1.0 + float((point - pos[b]) @ axis[b]) / length[b]
 
-    specs = {"leg": LEG_KNOTS, "arm": ARM_KNOTS}
+    # Each landmark's knot, or the two ends of its plateau (LIMB_PLATEAU), in chain order.
+    specs = {}
+    for limb, spec in (("leg", LEG_KNOTS), ("arm", ARM_KNOTS)):
+        specs[limb] = [(knot, q, side) for knot, q in spec
+                       for side in ((-1.0, 1.0) if knot in LIMB_PLATEAU else (0.0,))]
     width = max(len(v) for v in specs.values())
     limb_knots = np.zeros((len(LIMB_CHAINS), width))
     limb_params = np.full((len(LIMB_CHAINS), width), -1, dtype=np.int64)
@@ -741,13 +767,19 @@ def build_model(template: Template, rig: Rig | None = None,
     for ci, chain in enumerate(LIMB_CHAINS):
         limb = chain.split("_")[0]
         spec = specs[limb]
-        at = [(knot, 0.0 if knot in ("hip", "shoulder") else 2.0 if knot == "ankle"
-               else chain_t(limb, centroid(knot))) for knot, _ in spec]
+        at = []
+        for knot, _, side in spec:
+            if knot in ("hip", "shoulder", "ankle"):
+                at.append((knot, 0.0 if knot != "ankle" else 2.0))
+                continue
+            t = chain_t(limb, centroid(knot)) + side * LIMB_PLATEAU.get(knot, 0.0)
+            # A plateau stops short of the joint beyond it, where the profile returns to 1.
+            at.append((knot, min(t, np.ceil(t) - MIN_KNOT_GAP) if side > 0 else t))
         kn = _knots(at, MIN_KNOT_GAP, f"{name}: {chain} girth profile")
         n_k = len(spec)
         limb_knots[ci, :n_k] = kn
         limb_knots[ci, n_k:] = kn[-1] + 1.0 + np.arange(width - n_k)
-        limb_params[ci, :n_k] = [PARAM_ID[q] if q else -1 for _, q in spec]
+        limb_params[ci, :n_k] = [PARAM_ID[q] if q else -1 for _, q, _ in spec]
         limb_count[ci] = n_k
 
     # The trunk frame and its knots.
@@ -762,9 +794,9 @@ def build_model(template: Template, rig: Rig | None = None,
         return h, (points - o) @ front - slope[1] * h
 
     def level(key: str) -> float:
-        return float(hz(pts[prog[key].points])[0].mean())
+        return float(hz(pts[m.home_points(key)])[0].mean())
 
-    ch, cz = hz(pts[prog["front_lower_torso"].points])
+    ch, cz = hz(pts[m.home_points("front_lower_torso")])
     low = int(np.argmin(ch))
     h_crotch, z_c = float(ch[low]), float(cz[low])
     shoulders = np.mean([rig.positions[rig.roles[f"upper_arm_{s}"]] for s in SIDES], axis=0)
@@ -844,6 +876,11 @@ def build_model(template: Template, rig: Rig | None = None,
                             "be kept on the floor")
         sole[k] = float((p[on] @ up).min())
     hips = np.array([roles.index(f"thigh_{s}") for s in SIDES])
+    # The crotch depth's unit: the hip joints' height above the crotch, or on a rig whose hip
+    # joints sit about or below it (CesiumMan's lie 13 mm under), a tenth of the rise from
+    # the crotch to the waist.
+    depth = max(float(np.mean([(rig.positions[rig.roles[f"thigh_{s}"]] - o) @ up
+                               for s in SIDES]) - h_crotch), 0.1 * (h_waist - h_crotch))
     return BodyModel(template=template, rig=rig, segmentation=seg, measurer=m,
                      bone_joint=np.array(bones, dtype=np.int64), bone_role=tuple(roles),
                      bone_pos=pos, bone_axis=axis, bone_len=length, bone_ramp=ramp,
@@ -859,7 +896,8 @@ def build_model(template: Template, rig: Rig | None = None,
                      node_s=node_s, node_beta=node_beta, node_gamma=node_gamma,
                      node_offset=node_offset,
                      node_world=world, feet=feet,
-                     sole=sole, floor=float(sole.min()), hips=hips, notes=tuple(notes))
+                     sole=sole, floor=float(sole.min()), hips=hips, crotch_depth=depth,
+                     notes=tuple(notes))
 
 
 # --- body coefficients ----------------------------------------------------------------------
@@ -943,6 +981,12 @@ def joint_displacements(model: BodyModel, params: np.ndarray) -> tuple[np.ndarra
                                .transpose(1, 0, 2).reshape(cb.size, -1)).reshape(n, mcount, 3)
     gb = np.nonzero(model.bone_girdle)[0]
     girdle = np.einsum("nb,mb,bd->nmd", k[:, gb], model.node_s[:, gb], model.bone_axis[gb])
+    up = model.trunk.up
+    # The legs' roots climb the trunk by the crotch depth's change (the floor shift then
+    # lowers the trunk onto them): the hip joints sit higher above the crotch.
+    climb = ((params[:, PARAM_ID["crotch_depth"]] - 1.0) * CROTCH_CLIMB
+             * model.crotch_depth)[:, None] * up
+    legs = {int(root_node[LENGTH_CHAINS.index(f"leg_{s}")]) for s in SIDES}
     dq = np.zeros((n, mcount, 3))
     for i in range(mcount):
         b = int(model.node_owner[i])
@@ -950,6 +994,8 @@ def joint_displacements(model: BodyModel, params: np.ndarray) -> tuple[np.ndarra
             continue  # above the pelvis (an armature root): only the floor shift moves it
         c = int(model.bone_chain[b])
         dq[:, i] = per_chain[:, i, c]
+        if i in legs:
+            dq[:, i] += climb
         if c == 0:
             dq[:, i] += model.node_gamma[i] * girdle[:, i]
         else:
@@ -957,7 +1003,6 @@ def joint_displacements(model: BodyModel, params: np.ndarray) -> tuple[np.ndarra
             dq[:, i] += (1.0 - beta) * per_chain[:, i, 0] + beta * dq[:, root_node[c]]
         if model.bone_head[b]:
             dq[:, i] += (eta - 1.0)[:, None] * model.node_offset[i]
-    up = model.trunk.up
     low = model.sole[None] + dq[:, bone_node[model.feet]] @ up                # (N, 2)
     sigma = model.floor - low.min(axis=1)
     return dq + sigma[:, None, None] * up, sigma
@@ -986,6 +1031,47 @@ def coefficients(model: BodyModel, params: np.ndarray) -> np.ndarray:
     c.cross[:] = c.lower[:, :, None] * c.beta[:, None, :]
     c.floor[:] = sigma
     return out
+
+
+def joint_basis(model: BodyModel) -> np.ndarray:
+    """(C, J, 3) float64: the bind-pose displacement of every skin joint per unit coefficient,
+    so that a body's adapted skeleton has its joints at rig.positions + coef @ basis, in closed
+    form (`joint_displacements`' formula, which is linear in a coefficient row's stretch,
+    root, head and floor blocks). Cached on the model."""
+    if "joint_basis" in model.cache:
+        return model.cache["joint_basis"]
+    lay = model.layout
+    tpl = model.template
+    basis = np.zeros((lay.size, tpl.num_nodes, 3))
+    k0 = lay.k.start
+    torso = np.nonzero(model.bone_chain == 0)[0]
+    girdle = np.nonzero(model.bone_girdle)[0]
+    roots = {int(n): c for c, n in enumerate(tpl.skin_joints[model.bone_joint[model.chain_root]])}
+    for i in range(tpl.num_nodes):
+        b = int(model.node_owner[i])
+        if i in roots and roots[i] > 0:
+            # A limb's root joint moves by its root coefficient (its displacement before the
+            # floor shift, the crotch depth's climb included).
+            basis[lay.root.start + 3 * roots[i] + np.arange(3), i, np.arange(3)] = 1.0
+            continue
+        if b < 0:
+            continue  # above the pelvis: only the floor shift moves it
+        c = int(model.bone_chain[b])
+        for j in np.nonzero(model.bone_chain == c)[0]:
+            basis[k0 + j, i] += model.node_s[i, j] * model.bone_axis[j]
+        if c == 0:
+            for j in girdle:
+                basis[k0 + j, i] += model.node_gamma[i] * model.node_s[i, j] * model.bone_axis[j]
+        else:
+            beta = model.node_beta[i]
+            for j in torso:
+                basis[k0 + j, i] += (1.0 - beta) * model.node_s[i, j] * model.bone_axis[j]
+            basis[lay.root.start + 3 * c + np.arange(3), i, np.arange(3)] += beta
+        if model.bone_head[b]:
+            basis[lay.head, i] += model.node_offset[i]
+    basis[lay.floor] += model.trunk.up
+    model.cache["joint_basis"] = basis[:, tpl.skin_joints]
+    return model.cache["joint_basis"]
 
 
 # --- the per-vertex formula -----------------------------------------------------------------
@@ -1275,6 +1361,8 @@ class Bodies:
     node_translations : (N, M, 3) float64 rest local translations of the adapted skeleton.
     inverse_bind : (N, J, 4, 4) float64 its inverse bind matrices (column vectors).
     joint_displacement : (N, M, 3) float64 node moves in bind space (floor shift included).
+    joints : (N, J, 3) float64 the skin joints' bind-pose positions on the adapted skeleton
+        (what `crowd.measure.Measurer.measure` takes with the positions).
     floor_shift : (N,) float64 metres along up the pelvis moved to keep the feet down.
     leg_ratio : (N,) float64 new / old hip-joint height above the floor (root-motion scale).
     """
@@ -1285,6 +1373,7 @@ class Bodies:
     node_translations: np.ndarray
     inverse_bind: np.ndarray
     joint_displacement: np.ndarray
+    joints: np.ndarray
     floor_shift: np.ndarray
     leg_ratio: np.ndarray
 
@@ -1382,5 +1471,7 @@ def _normals(jac: np.ndarray, normals: np.ndarray) -> np.ndarray:
 
 def _bodies(model: BodyModel, params: np.ndarray, pos: np.ndarray, nrm: np.ndarray) -> Bodies:
     trans, ibm, dq, sigma, ratio = adapt_skeleton(model, params)
+    joints = model.rig.positions[None] + dq[:, model.template.skin_joints]
     return Bodies(params=params, positions=pos, normals=nrm, node_translations=trans,
-                  inverse_bind=ibm, joint_displacement=dq, floor_shift=sigma, leg_ratio=ratio)
+                  inverse_bind=ibm, joint_displacement=dq, joints=joints, floor_shift=sigma,
+                  leg_ratio=ratio)

@@ -15,7 +15,8 @@ stays put. Other nodes' translation channels keep their animated offsets from th
 translation. `stance_slide` measures what is left of the skating.
 
 `write_avatar` is `crowd fit`: targets in, .glb and a JSON report out, every achieved value
-measured afresh on the mesh as written.
+measured by a fresh analysis of the file as written (`crowd.landmarks.analyse`, as `crowd
+measure` does it).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from .body import PARAMS, BodyModel, build_model, deform
 from .errors import CrowdError
 from .fit import ACCURACY_MM, KEY_ID, Fit, FitError, fit
 from .io_util import atomic_write_text
-from .landmarks import KEYS
+from .landmarks import KEYS, analyse
 from .skinning import global_matrices, joint_palette, linear_blend_skin, local_matrices
 from .template import Channel, Clip, Template
 
@@ -319,15 +320,27 @@ def write_avatar(template: str | Path, targets: dict[str, float], out: str | Pat
     if written.num_vertices != tpl.num_vertices:
         raise CrowdError(f"{out}: read back {written.num_vertices} vertices, wrote "
                          f"{tpl.num_vertices}")
-    achieved = model.measurer.measure(written.positions.astype(np.float64))
-    doc = report(fitted, achieved, model, body, {"out": str(out)}, survey=given)
+    # The report is a fresh analysis of the file as written (its own rig, segments and
+    # slices, knowing nothing of the template or the fit): what anyone measuring it finds.
+    # A best-effort body can be too far from any person for that (a crotch above its waist);
+    # its report then gives the template's rules evaluated on it, and says so.
+    try:
+        achieved = analyse(written).values
+        measured = f"afresh on {out} (crowd measure)"
+    except CrowdError as exc:
+        if not best_effort:
+            raise
+        achieved = fitted.achieved[0]
+        measured = (f"by the template's rules on the fitted body: a fresh analysis of {out} "
+                    f"failed ({exc})")
+    doc = report(fitted, achieved, model, body, {"out": str(out), "measured": measured},
+                 survey=given)
     if not best_effort:
-        # fit() reached every key on the float64 proxies; the file holds float32 vertices.
         miss = [k for k in KEYS if fitted.requested[KEY_ID[k]]
                 and not abs(doc["measurements"][k]["error"]) <= ACCURACY_MM]
         if miss:
-            raise FitError(f"{out}: measured on the written mesh, {', '.join(miss)} missed "
-                           f"the target by more than {ACCURACY_MM} mm", miss)
+            raise FitError(f"{out}: measured afresh on the written file, {', '.join(miss)} "
+                           f"missed the target by more than {ACCURACY_MM} mm", miss)
     if report_path is not None:
         atomic_write_text(report_path, json.dumps(doc, indent=2) + "\n")
     return doc

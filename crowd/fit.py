@@ -2,10 +2,12 @@
 
 `fit(template, targets)` finds, for each of N bodies, the 21 multipliers of `crowd.body.PARAMS`
 whose deformed body measures the targets. Like the paper it works on the proxies only: it
-deforms just the few thousand template vertices the Table-1 proxies read
-(`Measurer.vertices`), never a whole mesh, and measures them with the template's own proxies.
-Keys left out of the targets are held at the template's own values, so asking for a waist
-changes the waist and nothing else a tape would notice.
+deforms just the template vertices the measurer reads (`Measurer.vertices`) and the joints of
+the adapted skeleton, in closed form (`crowd.body.joint_basis`), never a whole mesh; but it
+measures them with the measurer's rules evaluated on each body (`crowd.measure`), so what it
+reaches is what a fresh analysis of the written avatar finds. Keys left out of the targets
+are held at the template's own values, so asking for a waist changes the waist and nothing
+else a tape would notice.
 
 The solver replaces the paper's one-multiplier-at-a-time binary search (which cannot account
 for landmarks that move one another: a longer thigh moves the hip and thigh slices, a deeper
@@ -19,8 +21,8 @@ multipliers against log measurements (girths are exactly linear there, lengths n
 2. Per body, Levenberg-Marquardt steps on a Jacobian started at the mean body's, moved by
    its curvature, and improved by Broyden's rank-one update after every step
    (`_levenberg_broyden`). Each multiplier stays within its bounds (the paper's [0.1, 10];
-   bones within [0.5, 2], the pelvis within [0.3, 2]); one at its bound that a step would
-   push out is held there.
+   bones within [0.5, 2], the crotch depth within CROTCH_DEPTH_RANGE); one at its bound that
+   a step would push out is held there.
 3. Bodies leave the iteration once every key is within TOL_MM, or when they stop improving;
    each iteration costs one deformation of the active bodies' proxies (a matrix product with
    the proxies' basis) and one measurement.
@@ -40,14 +42,15 @@ longer still, as it crosses the belly (flat at the belly's bound) and the front 
 between the legs. ANSUR II's crotch point is not that lowest point: its front crotch length
 is shorter than the rise for 5.1% of the men and 0.6% of the women. As the templates get them
 (`crowd.anthropometry.to_template`, which keeps each person's rise and scales what the belly
-and seat add to it), 4 of ANSUR II's 4,082 men still ask for a front curve shorter than the
-rise, which fit() refuses as contradictory without best_effort, and 12 more for one too close
-to it; 8 men and 7 women ask for a rise shorter than the pelvis bone's bound allows (under
-0.68 of the template's). Where keys cannot all be met, the compromise is the nearest body in
-mm with the crotch curves weighted a tenth (COMPROMISE_WEIGHT), so those bodies keep their
-heights and girths and the curves take the miss, except where the rise itself is out of
-reach. The mannequins reach every key within 1 mm for 1,979 of the 1,986 ANSUR II women and
-4,058 of the 4,082 men. `Fit.why` says, per body and key missed, why.
+and seat add to it), a few of ANSUR II's men still ask for a front curve shorter than the
+rise, which fit() refuses as contradictory without best_effort, and some more for one too
+close to it. The waist is the skeleton's (27% of the way from the hip joints to the neck
+joint), so the rise from the crotch to it is set by the crotch depth (the hip joints' height
+above the crotch, CROTCH_DEPTH_RANGE), which a few bodies need beyond its bounds. Where keys
+cannot all be met, the compromise is the nearest body in mm with the crotch curves weighted a
+tenth (COMPROMISE_WEIGHT), so those bodies keep their heights and girths and the curves take
+the miss. The mannequins reach every key within 1 mm for 99.6% of ANSUR II's women and 99.2%
+of its men (`benchmarks/bench_fit.py`). `Fit.why` says, per body and key missed, why.
 """
 
 from __future__ import annotations
@@ -57,7 +60,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .body import KEY_PARAM, PARAM_ID, PARAMS, BodyModel, build_model, coefficients
+from .body import (
+    KEY_PARAM,
+    PARAM_ID,
+    PARAMS,
+    BodyModel,
+    build_model,
+    coefficients,
+    joint_basis,
+)
 from .errors import CrowdError
 from .landmarks import KEYS
 from .template import Template
@@ -67,12 +78,12 @@ MULTIPLIER_RANGE = (0.1, 10.0)  # §3.5.2: "the multiplier value varies between 
 # tenth (which the paper's range allows) folds the skin round it, and no body in ANSUR II
 # needs it; its key is then reported as unreachable.
 LENGTH_RANGE = (0.5, 2.0)
-# ... except the pelvis bone, whose stretch is nearly all of the crotch-to-waist rise
-# (waist_height - inside_leg): ANSUR II's rises go down to 0.57-0.63 of the mannequins'
-# (200-208 mm), and half that short bone (9-10 cm) only reaches 0.78 (2.3% of the women, 1.1%
-# of the men need less). At 0.3 the rise reaches 0.68 (0.25% and 0.17% need less); below about
-# 0.2 the skin behind the pelvis turns over.
-PELVIS_RANGE = (0.3, 2.0)
+# The crotch depth (the hip joints' height above the crotch, which with the skeleton's waist
+# sets the crotch-to-waist rise; `crowd.body.CROTCH_CLIMB`) from half the template's below
+# the crotch to three times as high above it: ANSUR II's (trochanterion - 12 mm - crotch
+# height) are 51 +- 16 mm (women) and 43 +- 19 mm (men), and the skeleton's estimate of the
+# omphalion is 19-21 mm (SD) off the survey's.
+CROTCH_DEPTH_RANGE = (0.25, 2.0)
 # The belly depth scales the seat between the legs too (crowd.body's lower-torso profile): at
 # 0.1 the seat's edges across the depth shrink to 0.09 of their length; 0.15 keeps them longer.
 BELLY_RANGE = (0.15, 10.0)
@@ -105,7 +116,7 @@ _WEIGHT = np.array([COMPROMISE_WEIGHT.get(k, 1.0) for k in KEYS])
 # Key param column order: row i of the Jacobian is key i, column j is the multiplier of key j.
 _COLUMN = np.array([PARAM_ID[KEY_PARAM[k]] for k in KEYS])
 # (2, 21) lower and upper bound of each key's multiplier.
-_RANGES = {"pelvis_length": PELVIS_RANGE, "belly_depth": BELLY_RANGE}
+_RANGES = {"crotch_depth": CROTCH_DEPTH_RANGE, "belly_depth": BELLY_RANGE}
 _BOUNDS = np.array([_RANGES.get(KEY_PARAM[k], LENGTH_RANGE if KEY_PARAM[k].endswith("_length")
                                 else MULTIPLIER_RANGE) for k in KEYS]).T
 
@@ -297,12 +308,16 @@ class _Proxies:
         self.model = model
         self.measurer = m
         self.dtype = dtype
-        basis = model.basis(m.vertices)                                        # (C, U, 3)
+        # The measurer's rows: its vertices, then its joints on the adapted skeleton.
+        basis = np.concatenate([model.basis(m.vertices), joint_basis(model)[:, m.joints]],
+                               axis=1)                                         # (C, U + A, 3)
+        rest = np.concatenate([model.template.positions[m.vertices],
+                               model.rig.positions[m.joints]])
         live = np.abs(basis).reshape(basis.shape[0], -1).max(axis=1) > 0
-        self.live = np.nonzero(live)[0]         # coefficients that move any proxy vertex
-        # The measurer's layout (3, U, C + 1): the live coefficients' displacements, then the
-        # template's positions (weight 1).
-        shapes = np.concatenate([basis[live], model.template.positions[m.vertices][None]])
+        self.live = np.nonzero(live)[0]         # coefficients that move any proxy row
+        # The measurer's layout (3, U + A, C + 1): the live coefficients' displacements, then
+        # the template's rows (weight 1).
+        shapes = np.concatenate([basis[live], rest[None]])
         self.shapes = np.ascontiguousarray(shapes.transpose(2, 1, 0), dtype=dtype)
 
     def __call__(self, params: np.ndarray, girth: str = "hull",

@@ -1,9 +1,12 @@
 """The 21 body measurements of the paper's Table 1, found on a template once (§3.5.1).
 
 `analyse(template)` slices the bind-pose mesh with planes placed from the rig (`crowd.rig`) and
-restricted to the body regions of the segmentation (`crowd.segmentation`), keeps each slice as
-edge proxies (v_i, v_j, r) and returns a `crowd.measure.Measurer` that measures any deformed
-copy of the template from those proxies alone, vectorised over thousands of bodies.
+restricted to the body regions of the segmentation (`crowd.segmentation`), and returns a
+`crowd.measure.Measurer`: the rules that placed each slice, and the template's slices round
+each place a rule can move to on another body (a band), as edge proxies (v_i, v_j, r). It
+measures any deformed copy of the template, vectorised over thousands of bodies, by
+evaluating the rules on that body's own joints and surface: what a fresh analysis of the
+copy's own mesh finds, as `crowd measure` of a fitted avatar does.
 
 Slices: a plane's intersection with the mesh is walked into ordered chains of cut edges
 (`section`). Only triangles whose three vertices lie in the landmark's regions take part (the
@@ -18,13 +21,18 @@ are differences of joint coordinates that assume a vertical limb. Where ANSUR II
 that definition is used, and `LANDMARKS` says so per landmark:
 
 - limb girths are perpendicular to the bone; the calf is the maximum and the ankle the minimum
-  over a range of the lower leg (ANSUR), the thigh is at the gluteal furrow, just below the
-  crotch (ANSUR), the wrist at the wrist joint and the knee at the knee joint (Table 1), the
-  upper arm at mid-length (ANSUR's biceps level; ANSUR tapes it flexed, a mannequin's is not);
-- torso girths are horizontal (perpendicular to the body's up): the hip at the greatest
-  backward protrusion of the buttocks, the chest at the bust point (greatest forward
-  protrusion), the waist at the omphalion; a mesh shows no navel reliably, so its level is
-  estimated from the skeleton (`WAIST_FRACTION`);
+  over a range of the lower leg (ANSUR; each body's extremum is found exactly, not on a grid),
+  the thigh is at the gluteal furrow, just below the crotch (ANSUR), the wrist at the wrist
+  joint and the knee at the knee joint (Table 1), the upper arm at mid-length (ANSUR's biceps
+  level; ANSUR tapes it flexed, a mannequin's is not);
+- torso girths are horizontal (perpendicular to the body's up), at levels set from the
+  skeleton and the crotch, as ANSUR II's means place its landmarks: the waist at the
+  omphalion, which a mesh does not show (`WAIST_FRACTION` of the way from the hip joints to
+  the neck joint), the hip at the buttock point (`HIP_FRACTION` of the way from the crotch up
+  to the waist) and the chest at the bust point (`CHEST_FRACTION` of the way from the waist to
+  the neck joint). A greatest protrusion is where a tape goes, but on a flat seat or chest it
+  is no single level, and the level a search finds jumps with small changes of shape (on a
+  fitted male mannequin the hip's fell 85 mm);
 - heights (stature, crotch, waist) are vertical in the bind pose, from the soles; the arm
   lengths are Table 1's joints without its vertical arm: the forearm from elbow joint to wrist
   joint along the bone, the upper arm from the acromion, as ANSUR tapes it with the arm
@@ -37,8 +45,9 @@ that definition is used, and `LANDMARKS` says so per landmark:
   shoulder seam, tried as the acromion, sits 52-59 mm over the mannequins' shoulder joints,
   1.0-1.4 SD long on the upper arm, and inside the joints on the MakeHuman rigs: fitted to
   typical people, both made every body's shoulders broader and its upper arms shorter);
-- the crotch and back curves lie in the mid-sagittal plane and end where the waist (and, for
-  the back, the neck joint's) level cuts them. They follow the midline's skin: where a tape
+- the crotch and back curves lie in the mid-sagittal plane (through the mid-hips, normal to
+  the body's left) and end where the waist (and, for the back, the neck joint's) level cuts
+  them. They follow the midline's skin: where a tape
   would bridge the gluteal cleft (2-3 cm deep on the bodies here) the curve dips into it, and
   the curve is split at its lowest point, where ANSUR's crotch point need not lie.
 
@@ -63,13 +72,13 @@ out, as ANSUR reports them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
 from .errors import CrowdError
 from .measure import (
-    Breadth,
+    Band,
     Curve,
     Distance,
     Girth,
@@ -77,6 +86,8 @@ from .measure import (
     Landmark,
     Level,
     Measurer,
+    Plane,
+    Ring,
     Sum,
     hull_perimeter_xy,
     plane_coordinates,
@@ -90,15 +101,22 @@ from .template import Template
 # joint, taking the hip joint at trochanterion - 12 mm and the neck joint at cervicale - 15 mm:
 # 0.268 for women, 0.273 for men (means of the public ANSUR II data).
 WAIST_FRACTION = 0.27
+# ANSUR II's buttock point (buttock height) lies this fraction of the way from the crotch up
+# to the omphalion: 0.26 for women, 0.20 for men (SD 0.09-0.10). The greatest protrusion of
+# the seat is where a tape goes, but on a flat seat it is no single level: on a fitted male
+# mannequin it fell 85 mm, and the girth with it, for a change of shape a tape would not see.
+HIP_FRACTION = 0.23
+# The bust point lies this fraction of the way from the omphalion up to the neck joint
+# (ANSUR II chest height, the neck joint at cervicale - 15 mm): 0.48 for women, 0.53 for men
+# (SD 0.04-0.05). The women's: the mannequins' arms meet their chests not far above it, and
+# their front profile, which a bust point would be searched on, rises to there on the male,
+# where the level would be where the arm's skin starts. The neck joint rather than the
+# shoulders: raising the arms to a T-pose lifts the shoulder joints 25 mm.
+CHEST_FRACTION = 0.48
 # Offsets as fractions of stature, so that a scaled body is sliced at scaled places:
 THIGH_BELOW_CROTCH = 0.018   # ANSUR's thigh girth is at the gluteal furrow (30 mm at 1.63 m)
-HIP_ABOVE_CROTCH = 0.012     # the hip level is searched from here up to the waist (20 mm)
 ANKLE_RANGE = (0.60, 0.90)   # fraction of knee -> ankle searched for the minimum (ankle girth)
 CALF_RANGE = (0.15, 0.60)    # ... and for the maximum (calf girth)
-# Fraction of waist -> shoulder joint height searched for the bust point: not from the waist
-# itself, or a belly that sticks out further than the bust would be taken for it. (ANSUR II
-# means: the chest height is 0.60 (women) and 0.67 (men) of the way.)
-CHEST_RANGE = (0.35, 0.90)
 UPPER_ARM_AT = 0.5           # fraction of shoulder -> elbow where the upper arm is taped
 # The acromion, from the shoulder joint's centre, as fractions of stature: 35 mm above and
 # 30 mm outside it at 1.67 m, over the humeral head. The mannequins are built so (from
@@ -107,13 +125,23 @@ UPPER_ARM_AT = 0.5           # fraction of shoulder -> elbow where the upper arm
 ACROMION_ABOVE_SHOULDER = 0.021
 ACROMION_OUTSIDE_SHOULDER = 0.018
 SCAN_STEPS = 16              # candidate planes per searched level; then as many again, finer
+GOLDEN_STEPS = 12            # then golden-section steps round the best (0.3% of a fine step)
 # Stature's ends: the highest of this many head vertices, the lowest of this many vertices
 # (the soles). A deformation that keeps the body upright keeps its extremes among them.
 HEAD_TOP_VERTICES = 24
 SOLE_VERTICES = 48
-ANCHOR_REACH = 1.5           # anchor vertices lie within this x the nearest vertex's distance ...
-ANCHOR_MIN_VERTICES = 24     # ... or are the nearest this many, whichever reaches further
-ANCHOR_DIRECTIONS = 32       # and one is taken per direction round the joint
+# A slice whose level a rule sets is cut from a band of the template's slices round it,
+# BAND_STEP of stature apart (1.7 mm at 1.67 m: a body's plane then lies within 0.8 mm of one,
+# inside the strip of triangles that slice crosses), reaching this far each way (fractions
+# of stature): how far the rule's level can move over the skin on a body of other
+# proportions (a longer spine and a deeper crotch move the waist up it).
+BAND_STEP = 0.001
+BAND_REACH = {"thigh_girth": 0.04, "upper_arm_girth": 0.01, "hip_girth": 0.02,
+              "waist_girth": 0.035, "chest_girth": 0.03}
+BAND_JUMP = 0.08             # a band stops at a slice this much longer or shorter than the last
+# The crotch and back curves are kept this far (fraction of stature) past the waist and the
+# neck joint's level, to be measured up to wherever a body's rules put those.
+CURVE_REACH = 0.05
 
 LANDMARKS: tuple[Landmark, ...] = (
     Landmark("ankle_girth", 1, "G", "anklecircumference", "06",
@@ -126,8 +154,8 @@ LANDMARKS: tuple[Landmark, ...] = (
              "girth at the knee joint, perpendicular to the mean of the thigh and calf axes "
              "(Table 1); ANSUR II has no knee circumference"),
     Landmark("thigh_girth", 4, "G", "thighcircumference", "104",
-             "girth perpendicular to the thigh through its axis 1.8% of stature (30 mm) below "
-             "the crotch (ANSUR: gluteal furrow; Table 1: 1/4 of hip to knee)"),
+             "girth perpendicular to the thigh where its bone reaches 1.8% of stature (30 mm) "
+             "below the crotch (ANSUR: gluteal furrow; Table 1: 1/4 of hip to knee)"),
     Landmark("wrist_girth", 5, "G", "wristcircumference", "127",
              "girth perpendicular to the forearm at the wrist joint (Table 1; ANSUR: at the "
              "stylion)"),
@@ -135,8 +163,8 @@ LANDMARKS: tuple[Landmark, ...] = (
              "girth perpendicular to the upper arm at mid-length (ANSUR: biceps level, flexed; "
              "Table 1: 1/4 of shoulder to elbow)"),
     Landmark("hip_girth", 7, "G", "buttockcircumference", "24",
-             "horizontal girth at the greatest backward protrusion of the buttocks, searched "
-             "from 1.2% of stature (20 mm) above the crotch to the waist (ANSUR)"),
+             "horizontal girth at the buttock point, estimated 23% of the way from the crotch "
+             "up to the waist (ANSUR II's mean buttock height: women 26%, men 20%)"),
     Landmark("waist_girth", 8, "G", "waistcircumference", "114",
              "horizontal girth at the omphalion level, estimated 27% of the way from the hip "
              "joints to the neck joint (ANSUR II: at the omphalion)"),
@@ -150,8 +178,9 @@ LANDMARKS: tuple[Landmark, ...] = (
              "level at the back (into the gluteal cleft, which a tape would bridge: relative)",
              relative=True),
     Landmark("chest_girth", 11, "G", "chestcircumference", "34",
-             "horizontal girth at the bust point, the torso's greatest forward protrusion over "
-             "35-90% of the way from the waist up to the shoulder joints (ANSUR)"),
+             "horizontal girth at the bust point, estimated 48% of the way from the waist up to "
+             "the neck joint, under the arms (ANSUR II's mean chest height: women 48%, men "
+             "53%)"),
     Landmark("back_width", 12, "L", "biacromialbreadth", "11",
              "distance between the acromions, each taken 1.8% of stature (30 mm) outside its "
              "shoulder joint (ANSUR: biacromial breadth, as Table 2 ties it; Table 1: the "
@@ -183,18 +212,13 @@ LANDMARKS: tuple[Landmark, ...] = (
              "top of the head above the soles, vertically"),
 )
 KEYS = tuple(lm.key for lm in LANDMARKS)
-# Joints measured through anchors ('spine_top': the top spine joint, where the arms branch).
-ANCHORS = ("head", "neck", "spine_top", "foot_l", "foot_r", "thigh_l", "thigh_r",
-           "upper_arm_l", "upper_arm_r", "calf_r", "forearm_r", "hand_r")
-# Regions an anchor's vertices may come from (a hanging hand never lends vertices to a hip).
-_ANCHOR_REGIONS = {
-    "head": ("head", "torso"), "neck": ("head", "torso"), "spine_top": ("torso",),
-    "foot_l": ("leg_l",),
-    "foot_r": ("leg_r",), "thigh_l": ("leg_l", "torso"), "thigh_r": ("leg_r", "torso"),
-    "upper_arm_l": ("arm_l", "torso"), "upper_arm_r": ("arm_r", "torso"),
-    "calf_r": ("leg_r",), "forearm_r": ("arm_r",), "hand_r": ("arm_r",),
-}
+# Joints the measurements read ('spine_top': the top spine joint, where the arms branch).
+JOINTS = ("head", "neck", "spine_top", "foot_l", "foot_r", "thigh_l", "thigh_r",
+          "upper_arm_l", "upper_arm_r", "calf_r", "forearm_r", "hand_r")
 _TRUNK = ("torso", "leg_l", "leg_r")
+# The chest with the arms: a tape passes under them, where they hang apart from the chest,
+# whatever the segmentation gives the skin under the armpits.
+_CHEST = _TRUNK + ("arm_l", "arm_r")
 
 
 class LandmarkError(CrowdError, ValueError):
@@ -361,14 +385,13 @@ def _plane_axes(normal: np.ndarray) -> np.ndarray:
 # --- proxies ------------------------------------------------------------------------------
 
 class _Proxies:
-    """Collects the proxy points, cut points and anchors, then freezes them into arrays."""
+    """Collects the proxy points and rings, then freezes them into arrays."""
 
     def __init__(self) -> None:
         self.ij: list[np.ndarray] = []
         self.r: list[np.ndarray] = []
         self.count = 0
-        self.cuts: list[tuple[int, int, float]] = []
-        self.anchors: list[tuple[np.ndarray, np.ndarray]] = []
+        self.rings: list[Ring] = []
 
     def edges(self, i: np.ndarray, j: np.ndarray, r: np.ndarray) -> np.ndarray:
         """Add edge points; returns their ids."""
@@ -384,24 +407,15 @@ class _Proxies:
     def vertices(self, v: np.ndarray) -> np.ndarray:
         return self.edges(v, v, np.zeros(v.size))
 
-    def cut(self, a: int, b: int, s: float) -> int:
-        """A point at fraction s from edge point a to edge point b; returns its id, which
-        counts after every edge point (fixed up in `measurer`)."""
-        self.cuts.append((int(a), int(b), float(s)))
-        return -len(self.cuts)                                    # placeholder: cut k is -k-1
-
-    def anchor(self, index: np.ndarray, weight: np.ndarray) -> None:
-        self.anchors.append((np.asarray(index, dtype=np.int64), np.asarray(weight)))
-
-
-def _affine_weights(points: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """(K,) weights w, sum 1, with sum w_k points_k = target, nearest to uniform (min-norm
-    correction of 1/K): w = 1/K + A^T (A A^T)^-1 (b - A 1/K), A = [points^T; 1]."""
-    k = points.shape[0]
-    a = np.vstack([points.T, np.ones(k)])                         # (4, K)
-    w0 = np.full(k, 1.0 / k)
-    rhs = np.append(target, 1.0) - a @ w0
-    return w0 + a.T @ np.linalg.solve(a @ a.T, rhs)
+    def ring(self, chain: Chain, hint: np.ndarray, third: np.ndarray, angle: np.ndarray
+             ) -> int:
+        """A closed loop as a ring, with the third edges (K, 2) of its triangles and its
+        points' angles (K,) round its axis; returns its id."""
+        third = np.asarray(third, dtype=np.int64)
+        self.rings.append(Ring(self.chain(chain), np.asarray(hint, dtype=bool),
+                               self.edges(third[:, 0], third[:, 1], np.zeros(len(third))),
+                               np.asarray(angle, dtype=np.float64)))
+        return len(self.rings) - 1
 
 
 # --- the analysis ---------------------------------------------------------------------------
@@ -477,138 +491,164 @@ class _Analysis:
         per, on = hull_perimeter_xy(x, y)
         return float(per[0]), on[:, 0]
 
-    def girth(self, c: Chain) -> Girth:
-        _, on = self.hull(c)
-        return Girth(self.proxies.chain(c), on)
+    def ring(self, c: Chain, axis: tuple[np.ndarray, np.ndarray] | None = None) -> int:
+        """A loop as a ring of the measurer, with its template hull as the hint and the third
+        edge of each triangle it crosses: a plane a few mm off crosses the strip of those
+        triangles on their edges, where it no longer crosses a cut edge. axis (a point and a
+        direction; default the vertical through the mid-hips) is what its points' angles are
+        taken round."""
+        nxt = np.roll(np.arange(c.i.size), -1)
+        corners = self.tri[c.faces]                                    # (K, 3)
+        cut = np.stack([c.i, c.j, c.i[nxt], c.j[nxt]], axis=1)
+        # The triangle's vertex on neither cut edge twice ... is the one both cut edges share;
+        # the third edge joins the other two.
+        shared = (corners[:, :, None] == cut[:, None, :2]).any(axis=2) & \
+                 (corners[:, :, None] == cut[:, None, 2:]).any(axis=2)
+        third = corners[~shared].reshape(-1, 2)
+        if axis is None:
+            axis = (self.mid_hips, self.up)
+        q = (c.points(self.p) - axis[0]) @ _plane_axes(np.asarray(axis[1], dtype=float)).T
+        return self.proxies.ring(c, self.hull(c)[1], third, np.arctan2(q[:, 1], q[:, 0]))
+
+    def girth(self, c: Chain, plane: Plane) -> Girth:
+        return Girth(self.ring(c), plane)
+
+    @property
+    def mid_hips(self) -> np.ndarray:
+        """(3,) halfway between the hip joints: on the body's plane of symmetry, wherever the
+        rig's pelvis joint sits."""
+        return 0.5 * (self.joint("thigh_l") + self.joint("thigh_r"))
 
     def axis_point(self, level: float) -> np.ndarray:
-        """Where the pelvis-to-neck axis reaches height `level`."""
-        a, b = self.joint("pelvis"), self.joint("neck")
+        """Where the trunk's axis (the mid-hips to the neck joint) reaches height `level`."""
+        a, b = self.mid_hips, self.joint("neck")
         return a + (b - a) * (level - self.h(a)) / (self.h(b) - self.h(a))
 
-    def anchor(self, role: str) -> None:
-        """Joint `role` as an affine combination of welded vertices round it: of the vertices
-        within ANCHOR_REACH x the nearest one's distance, the one lying most nearly in each of
-        ANCHOR_DIRECTIONS directions from the joint. Vertices on every side keep the weights
-        near uniform (1 / count), so a deformed surface moves the anchor as it moves the joint's
-        surroundings, without the leverage of an extrapolation."""
-        j = self.joint(role)
-        regions = _ANCHOR_REGIONS[role]
-        cand = np.nonzero(np.isin(self.regions, [REGION_ID[r] for r in regions])
-                          & (self.rep == np.arange(self.rep.size)))[0]
-        if cand.size < 4:
-            raise LandmarkError(self.name, f"{role} joint", f"{cand.size} vertices in regions "
-                                f"{', '.join(regions)}; an anchor needs 4 round the joint")
-        off = self.p[cand] - j
-        d = np.linalg.norm(off, axis=1)
-        m = min(ANCHOR_MIN_VERTICES, cand.size) - 1
-        near = d <= max(ANCHOR_REACH * d.min(), np.partition(d, m)[m])
-        cand, off, d = cand[near], off[near], d[near]
-        k = np.arange(ANCHOR_DIRECTIONS) + 0.5                        # Fibonacci sphere
-        z = 1.0 - 2.0 * k / ANCHOR_DIRECTIONS
-        phi = np.pi * (3.0 - np.sqrt(5.0)) * k
-        dirs = np.stack([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z],
-                        axis=1)
-        idx = cand[np.unique(np.argmax((off / d[:, None]) @ dirs.T, axis=0))]
-        spread = np.linalg.svd(self.p[idx] - self.p[idx].mean(axis=0), compute_uv=False)
-        if idx.size < 4 or spread[-1] <= 1e-6 * spread[0]:
-            raise LandmarkError(self.name, f"{role} joint", "the vertices round the joint are "
-                                "coplanar; they cannot place it")
-        self.proxies.anchor(idx, _affine_weights(self.p[idx], j))
+    def band(self, key: str, regions: tuple[str, ...], origin_at, normal: np.ndarray,
+             home: float, reach: float, step: float, where: str) -> tuple[np.ndarray, int]:
+        """The rings of a Band: loops on planes origin_at(home + k step) for |k step| <= reach,
+        walking out from home each way while a loop closes round the origin and its girth
+        stays within BAND_JUMP of its neighbour's (where the arms meet the chest, the loop
+        suddenly takes them in). Returns the ring ids in order of the parameter and the index
+        of home's."""
+        first = self.loop(regions, origin_at(home), normal, key)
+        if first is None:
+            raise LandmarkError(self.name, key, f"no closed slice loop round {where} (regions "
+                                                f"{', '.join(regions)})")
+        found = {0: first}
+        for sign in (-1, 1):
+            prev = self.hull(first)[0]
+            for k in range(1, int(reach / step + 1e-9) + 1):
+                c = self.loop(regions, origin_at(home + sign * k * step), normal, key)
+                if c is None:
+                    break
+                g = self.hull(c)[0]
+                if abs(g - prev) > BAND_JUMP * prev:
+                    break
+                found[sign * k], prev = c, g
+        ks = sorted(found)
+        if len(ks) < 3 or ks[0] == 0 or ks[-1] == 0:
+            raise LandmarkError(self.name, key, f"the slices round {where} stop at the "
+                                "measuring level; the measurement could not follow a body "
+                                "whose proportions move it")
+        axis = (origin_at(home), normal)
+        return (np.array([self.ring(found[k], axis) for k in ks], dtype=np.int64),
+                ks.index(0))
 
 
-def _crossings(chain: Chain, pts: np.ndarray, heights: np.ndarray, level: float
-               ) -> list[tuple[int, float]]:
-    """Where a chain crosses height `level`: (segment k, fraction s from point k to point
-    k + 1) for each of its segments (the closing one too, for a loop) that straddles it."""
-    a = heights - level
-    b = np.roll(a, -1)
-    k = np.nonzero((a < 0) != (b < 0))[0]
-    if not chain.closed:
-        k = k[k < pts.shape[0] - 1]
-    return [(int(i), float(a[i] / (a[i] - b[i]))) for i in k]
-
-
-def _between(n: int, c0: int, c1: int, closed: bool) -> np.ndarray | None:
-    """Point indices after segment c0 up to the start of segment c1, walking forward: the
-    points between crossings on those segments; None where an open chain would wrap."""
-    if c1 > c0:
-        return np.arange(c0 + 1, c1 + 1)
-    if not closed:
-        return None
-    return np.concatenate([np.arange(c0 + 1, n), np.arange(0, c1 + 1)])
-
-
-def _curve(an: _Analysis, chain: Chain, pts: np.ndarray, c0: tuple[int, float],
-           c1: tuple[int, float], inside) -> np.ndarray | None:
-    """Proxy ids of the curve along `chain` from crossing c0 to crossing c1 (cut point, chain
-    points, cut point), taking whichever way round has every chain point in it satisfy
-    inside(points (K, 3)) -> (K,) bool; None when neither does."""
-    n = pts.shape[0]
-    for a, b, forward in ((c0, c1, True), (c1, c0, False)):
-        idx = _between(n, a[0], b[0], chain.closed)
-        if idx is None or not idx.size or not inside(pts[idx]).all():
-            continue
-        ids = an.proxies.chain(chain, idx)
-
-        def cut_at(c: tuple[int, float]) -> int:
-            pa, pb = an.proxies.chain(chain, np.array([c[0], (c[0] + 1) % n]))
-            return an.proxies.cut(pa, pb, c[1])
-
-        ids = np.concatenate([[cut_at(a)], ids, [cut_at(b)]])
-        return ids if forward else ids[::-1]
-    return None
+def _walk(chain: Chain, heights: np.ndarray, start: int, step: int, stop: float
+          ) -> np.ndarray | None:
+    """Point indices along a chain from `start`, one `step` (+1 / -1) at a time, up to the
+    first point above height `stop` (included); None where an open chain ends first or a loop
+    comes round to `start`."""
+    n = heights.shape[0]
+    out = [start]
+    i = start
+    while heights[i] <= stop:
+        i += step
+        if chain.closed:
+            i %= n
+            if i == start:
+                return None
+        elif not 0 <= i < n:
+            return None
+        out.append(i)
+    return np.array(out, dtype=np.int64)
 
 
 def _sagittal(an: _Analysis, waist: float) -> tuple[Chain, np.ndarray]:
-    """The mid-sagittal section of the trunk and head (the plane through the pelvis joint
-    normal to the body's left): its longest chain crossing the waist level at least twice."""
+    """The mid-sagittal section of the trunk and head (the plane through the mid-hips normal
+    to the body's left): its longest chain below and above the waist level."""
     best = None
-    for c in an.chains(_TRUNK + ("head",), an.joint("pelvis"), an.left, "front_lower_torso"):
+    for c in an.chains(_TRUNK + ("head",), an.mid_hips, an.left, "front_lower_torso"):
         pts = c.points(an.p)
-        if len(_crossings(c, pts, an.h(pts), waist)) >= 2 and (
-                best is None or c.i.size > best[0].i.size):
+        h = an.h(pts)
+        if h.min() < waist < h.max() and (best is None or c.i.size > best[0].i.size):
             best = (c, pts)
     if best is None:
         raise LandmarkError(an.name, "front_lower_torso", "the mid-sagittal section does not "
-                                                          "cross the waist level twice")
+                                                          "cross the waist level")
+    return best
+
+
+def _search(an: _Analysis, key: str, regions, origin_at, normal, lo: float, hi: float, score,
+            where: str) -> Chain:
+    """The loop scoring highest over planes at parameters lo..hi (origin_at(u) -> (3,)):
+    SCAN_STEPS planes, then as many again round the best, then a golden-section search round
+    the best of those, so that the extremum is found wherever it lies, not on a grid."""
+    def at(u: float) -> tuple[Chain | None, float]:
+        c = an.loop(regions, origin_at(u), normal, key)
+        return c, (score(c) if c is not None else -np.inf)
+
+    def best_of(us: np.ndarray) -> tuple[Chain | None, float, float]:
+        best, best_s, best_u = None, -np.inf, float(us[0])
+        for u in us:
+            c, sc = at(float(u))
+            if c is not None and sc > best_s:
+                best, best_s, best_u = c, sc, float(u)
+        return best, best_s, best_u
+
+    step = (hi - lo) / (SCAN_STEPS - 1)
+    best, best_s, u = best_of(np.linspace(lo, hi, SCAN_STEPS))
+    if best is None:
+        raise LandmarkError(an.name, key, f"no closed slice loop round {where} (regions "
+                                          f"{', '.join(regions)})")
+    a, b = max(lo, u - step), min(hi, u + step)
+    fine = best_of(np.linspace(a, b, SCAN_STEPS))
+    if fine[0] is not None and fine[1] >= best_s:
+        best, best_s, u = fine
+    fine_step = (b - a) / (SCAN_STEPS - 1)
+    a, b = max(lo, u - fine_step), min(hi, u + fine_step)
+    g = 0.5 * (np.sqrt(5.0) - 1.0)
+    x1, x2 = b - g * (b - a), a + g * (b - a)
+    (c1, s1), (c2, s2) = at(x1), at(x2)
+    for _ in range(GOLDEN_STEPS):
+        if s1 >= s2:
+            b, x2, c2, s2 = x2, x1, c1, s1
+            x1 = b - g * (b - a)
+            c1, s1 = at(x1)
+        else:
+            a, x1, c1, s1 = x1, x2, c2, s2
+            x2 = a + g * (b - a)
+            c2, s2 = at(x2)
+    for c, sc in ((c1, s1), (c2, s2)):
+        if c is not None and sc >= best_s:
+            best, best_s = c, sc
     return best
 
 
 def _measurer(an: _Analysis, template: Template, programs: list) -> Measurer:
-    """Freeze the proxies: rows into the used vertices, cut placeholders after the edges."""
+    """Freeze the proxies: edge points into the used vertices, the joints into skin joints."""
     px = an.proxies
     ij = np.concatenate(px.ij)
-    e = ij.shape[0]
-
-    def fix(ids: np.ndarray) -> np.ndarray:
-        ids = np.asarray(ids, dtype=np.int64)
-        return np.where(ids < 0, e - ids - 1, ids)
-
-    def fixed(prog):
-        if isinstance(prog, Sum):
-            return replace(prog, parts=tuple(fixed(p) for p in prog.parts))
-        if isinstance(prog, Height):
-            return Height(*(replace(lv, points=fix(lv.points)) for lv in (prog.top, prog.bottom)))
-        if hasattr(prog, "points"):
-            return replace(prog, points=fix(prog.points))
-        return prog
-
-    cut_ab = np.array([c[:2] for c in px.cuts], dtype=np.int64).reshape(-1, 2)
-    cut_s = np.array([c[2] for c in px.cuts], dtype=np.float64)
-    width = max(a[0].size for a in px.anchors)
-    a_idx = np.zeros((len(px.anchors), width), dtype=np.int64)
-    a_w = np.zeros((len(px.anchors), width))
-    for k, (idx, w) in enumerate(px.anchors):
-        a_idx[k], a_w[k, :w.size] = idx[0], w                      # padding: weight 0
-        a_idx[k, :idx.size] = idx
-    vertices, inv = np.unique(np.concatenate([ij.ravel(), a_idx.ravel()]), return_inverse=True)
-    m = Measurer(template=an.name, num_vertices=int(an.p.shape[0]), landmarks=LANDMARKS,
-                 programs=tuple(fixed(p) for p in programs), vertices=vertices,
-                 edge_ij=inv[:ij.size].reshape(-1, 2), edge_r=np.concatenate(px.r),
-                 cut_ab=cut_ab, cut_s=cut_s, anchor_index=inv[ij.size:].reshape(a_idx.shape),
-                 anchor_weight=a_w, anchor_names=ANCHORS)
-    m.values = m.measure(template.positions.astype(np.float64))
+    vertices, inv = np.unique(ij.ravel(), return_inverse=True)
+    joints = np.array([an.rig.joint(_top_spine(an.rig) if r == "spine_top" else r)
+                       for r in JOINTS], dtype=np.int64)
+    m = Measurer(template=an.name, num_vertices=int(an.p.shape[0]),
+                 num_joints=int(template.num_joints), landmarks=LANDMARKS,
+                 programs=tuple(programs), vertices=vertices, joints=joints, joint_names=JOINTS,
+                 edge_ij=inv.reshape(-1, 2), edge_r=np.concatenate(px.r), rings=tuple(px.rings))
+    m.values = m.measure(template.positions.astype(np.float64), an.rig.positions)
     return m
 
 
@@ -623,135 +663,148 @@ def analyse(template: Template, rig: Rig | None = None,
     rig = rig if rig is not None else find_rig(template)
     seg = segmentation if segmentation is not None else segment(template, rig)
     an = _Analysis(template, rig, seg)
-    for role in ANCHORS:
-        an.anchor(role)
-    anchor = {role: k for k, role in enumerate(ANCHORS)}
+    joint = {role: k for k, role in enumerate(JOINTS)}
     up = an.up
     prog: dict[str, object] = {}
 
-    # Levels: the waist from the skeleton, the crotch from the mid-sagittal section.
-    hips = 0.5 * (an.h(an.joint("thigh_l")) + an.h(an.joint("thigh_r")))
-    neck_h = an.h(an.joint("neck"))
-    waist = hips + WAIST_FRACTION * (neck_h - hips)
-    sag, sag_pts = _sagittal(an, waist)
-    sag_h = an.h(sag_pts)
-    crotch = float(sag_h.min())
+    def at_joint(role: str) -> Level:
+        return Level("joint", joint=joint[role])
+
+    # Stature: the top of the head above the soles.
     h_all = np.where(an.rep == np.arange(an.rep.size), an.h(an.p), np.nan)   # welded only
     order = np.argsort(h_all)                                                   # nan last
     floor = Level("min", an.proxies.vertices(order[:SOLE_VERTICES]))
     stature = float(np.nanmax(h_all) - np.nanmin(h_all))
     head = np.nonzero((an.regions == REGION_ID["head"]) & ~np.isnan(h_all))[0]
-    top = head[np.argsort(h_all[head])[-HEAD_TOP_VERTICES:]]
+    top = Level("max", an.proxies.vertices(head[np.argsort(h_all[head])[-HEAD_TOP_VERTICES:]]))
+    prog["body_height"] = Height(top, floor)
+    step = BAND_STEP * stature
+
+    # The waist from the skeleton; the crotch and the back's midline from the mid-sagittal
+    # section, each curve reaching well past the heights it is measured between.
+    hips = 0.5 * (an.h(an.joint("thigh_l")) + an.h(an.joint("thigh_r")))
+    neck_h = float(an.h(an.joint("neck")))
+    waist_h = float(hips + WAIST_FRACTION * (neck_h - hips))
+    waist = Level("sum", parts=(at_joint("thigh_l"), at_joint("thigh_r"), at_joint("neck")),
+                  weights=(0.5 * (1 - WAIST_FRACTION), 0.5 * (1 - WAIST_FRACTION),
+                           WAIST_FRACTION))
+    sag, sag_pts = _sagittal(an, waist_h)
+    sag_h = an.h(sag_pts)
+    low = int(np.argmin(sag_h))
+    crotch_h = float(sag_h[low])
+    reach = CURVE_REACH * stature
+    walks = [_walk(sag, sag_h, low, s, waist_h + reach) for s in (1, -1)]
+    if any(w is None for w in walks):
+        raise LandmarkError(an.name, "front_lower_torso", "the mid-sagittal section has no "
+                                                          "curve from the crotch up to the "
+                                                          "waist, front and back")
+    depth = [float(sag_pts[w[np.argmax(sag_h[w] > waist_h)]] @ an.front) for w in walks]
+    forward = int(np.argmax(depth))
+    front_w, back_w = walks[forward], walks[1 - forward]
+    idx = np.concatenate([front_w[::-1], back_w[1:]])
+    crotch_ids = an.proxies.chain(sag, idx)
+    crotch_home = crotch_ids[sag_h[idx] <= waist_h]
+    prog["front_lower_torso"] = Curve(crotch_ids, "to_lowest", top=waist, home=crotch_home)
+    prog["back_lower_torso"] = Curve(crotch_ids, "from_lowest", top=waist, home=crotch_home)
+    crotch = Level("min", crotch_ids)
+    spine = _walk(sag, sag_h, low, (1, -1)[1 - forward], neck_h + reach)
+    if spine is None:
+        raise LandmarkError(an.name, "back_length", "the mid-sagittal section has no curve up "
+                                                    "the back from the waist to the neck joint")
+    spine_ids = an.proxies.chain(sag, spine)
+    prog["back_length"] = Curve(
+        spine_ids, "whole", bottom=waist, top=at_joint("neck"),
+        home=spine_ids[(sag_h[spine] >= waist_h) & (sag_h[spine] <= neck_h)])
 
     def tape(c: Chain) -> float:
         return an.hull(c)[0]
-
-    def search(key: str, regions, origin_at, normal, lo: float, hi: float, score, where: str
-               ) -> Chain:
-        """The loop scoring highest over planes at parameters lo..hi (origin_at(u) -> (3,)),
-        searched on SCAN_STEPS planes and then as many again round the best."""
-        def best_of(us: np.ndarray) -> tuple[Chain | None, float, float]:
-            best, best_s, best_u = None, -np.inf, float(us[0])
-            for u in us:
-                c = an.loop(regions, origin_at(u), normal, key)
-                if c is not None and score(c) > best_s:
-                    best, best_s, best_u = c, score(c), float(u)
-            return best, best_s, best_u
-
-        step = (hi - lo) / (SCAN_STEPS - 1)
-        best, _, u = best_of(np.linspace(lo, hi, SCAN_STEPS))
-        if best is None:
-            raise LandmarkError(an.name, key, f"no closed slice loop round {where} (regions "
-                                              f"{', '.join(regions)})")
-        fine = best_of(np.linspace(max(lo, u - step), min(hi, u + step), SCAN_STEPS))[0]
-        return fine if fine is not None else best
 
     # Limb girths, right side, perpendicular to the bone.
     knee, ankle, hip_j = an.joint("calf_r"), an.joint("foot_r"), an.joint("thigh_r")
     calf_dir = (ankle - knee) / np.linalg.norm(ankle - knee)
     thigh_dir = (knee - hip_j) / np.linalg.norm(knee - hip_j)
-    # A limb's region with the torso: segmentation may leave a few vertices of a limb's root,
-    # or of a coarse mesh's knee, in the torso; never the other limbs or the head.
-    leg = ("leg_r", "torso")
+    # The leg's slices may take in the torso and the other leg: segmentation leaves some of a
+    # leg's root, or of a coarse mesh's knee, in the torso, and where a body's proportions
+    # move the skin it gives the inner thighs to one or the other (a slice that the other leg
+    # joins fails the band's jump check or is no loop round the bone). Never an arm: a hand
+    # hangs by the thigh.
+    leg = _TRUNK
 
     def on_calf(u: float) -> np.ndarray:
         return knee + u * (ankle - knee)
 
-    prog["ankle_girth"] = an.girth(search("ankle_girth", leg, on_calf, calf_dir, *ANKLE_RANGE,
-                                          lambda c: -tape(c), "the right lower leg"))
-    prog["calf_girth"] = an.girth(search("calf_girth", leg, on_calf, calf_dir, *CALF_RANGE,
-                                         tape, "the right lower leg"))
+    # Each ring is cut on a body by its rule's plane: perpendicular to the bone, through its
+    # own centre (an extremum the deformation carries), a joint or a bone's midpoint.
+    along_calf = Plane(normal=((joint["calf_r"], joint["foot_r"]),))
+    prog["ankle_girth"] = an.girth(_search(an, "ankle_girth", leg, on_calf, calf_dir,
+                                           *ANKLE_RANGE, lambda c: -tape(c),
+                                           "the right lower leg"), along_calf)
+    prog["calf_girth"] = an.girth(_search(an, "calf_girth", leg, on_calf, calf_dir,
+                                          *CALF_RANGE, tape, "the right lower leg"), along_calf)
     knee_n = (calf_dir + thigh_dir) / np.linalg.norm(calf_dir + thigh_dir)
     prog["knee_girth"] = an.girth(an.need_loop(leg, knee, knee_n, "knee_girth",
-                                               "the right knee joint"))
-    thigh_level = crotch - THIGH_BELOW_CROTCH * stature
-    f = (an.h(hip_j) - thigh_level) / (an.h(hip_j) - an.h(knee))
-    prog["thigh_girth"] = an.girth(an.need_loop(leg, hip_j + f * (knee - hip_j), thigh_dir,
-                                                "thigh_girth", "the right thigh"))
+                                               "the right knee joint"),
+                                  Plane(at=((joint["calf_r"], 1.0),),
+                                        normal=((joint["thigh_r"], joint["calf_r"]),
+                                                (joint["calf_r"], joint["foot_r"]))))
+    # The thigh below the crotch, at the fraction of the thigh bone where it reaches that
+    # height; the rule is evaluated anew on every body.
+    thigh_at = Level("sum", parts=(crotch, top, floor),
+                     weights=(1.0, -THIGH_BELOW_CROTCH, THIGH_BELOW_CROTCH))
+    thigh_h = crotch_h - THIGH_BELOW_CROTCH * stature
+    bone = float(np.linalg.norm(knee - hip_j))
+    f = (an.h(hip_j) - thigh_h) / (an.h(hip_j) - an.h(knee))
+    rings, home = an.band("thigh_girth", leg, lambda u: hip_j + u * (knee - hip_j), thigh_dir,
+                          f, BAND_REACH["thigh_girth"] * stature / bone, step / bone,
+                          "the right thigh")
+    prog["thigh_girth"] = Band(rings, thigh_at, (joint["thigh_r"], joint["calf_r"]), "girth",
+                               int(rings[home]))
     shoulder, elbow, wrist = (an.joint("upper_arm_r"), an.joint("forearm_r"),
                               an.joint("hand_r"))
     arm = ("arm_r", "torso")
     prog["wrist_girth"] = an.girth(an.need_loop(
         arm, wrist, (wrist - elbow) / np.linalg.norm(wrist - elbow), "wrist_girth",
-        "the right wrist joint"))
-    prog["upper_arm_girth"] = an.girth(an.need_loop(
-        arm, shoulder + UPPER_ARM_AT * (elbow - shoulder),
-        (elbow - shoulder) / np.linalg.norm(elbow - shoulder), "upper_arm_girth",
-        "the right upper arm"))
+        "the right wrist joint"), Plane(at=((joint["hand_r"], 1.0),),
+                                        normal=((joint["forearm_r"], joint["hand_r"]),)))
+    # The upper arm's skin round the armpit moves with the chest, so on another body the
+    # bone's midpoint lies a few mm up or down the skin: a band.
+    bone = float(np.linalg.norm(elbow - shoulder))
+    rings, home = an.band("upper_arm_girth", arm, lambda u: shoulder + u * (elbow - shoulder),
+                          (elbow - shoulder) / bone, UPPER_ARM_AT,
+                          BAND_REACH["upper_arm_girth"] * stature / bone, step / bone,
+                          "the right upper arm")
+    prog["upper_arm_girth"] = Band(rings, UPPER_ARM_AT, (joint["upper_arm_r"],
+                                                         joint["forearm_r"]), "girth",
+                                   int(rings[home]))
 
-    # Torso girths, horizontal.
-    def front_of(c: Chain) -> np.ndarray:
-        return c.points(an.p) @ an.front
+    # Torso girths, horizontal, at levels set from the crotch, the waist and the shoulders.
+    def torso_band(key: str, regions: tuple[str, ...], at: Level, level: float, where: str
+                   ) -> tuple[np.ndarray, int]:
+        return an.band(key, regions, an.axis_point, up, level, BAND_REACH[key] * stature,
+                       step, where)
 
-    hip = search("hip_girth", _TRUNK, an.axis_point, up, crotch + HIP_ABOVE_CROTCH * stature,
-                 waist, lambda c: -front_of(c).min(), "the hips")
-    prog["hip_girth"] = an.girth(hip)
-    prog["waist_girth"] = an.girth(an.need_loop(_TRUNK, an.axis_point(waist), up,
-                                                "waist_girth", "the waist"))
-    rise = float(an.h(shoulder)) - waist
-    chest = an.girth(search("chest_girth", _TRUNK, an.axis_point, up,
-                            waist + CHEST_RANGE[0] * rise, waist + CHEST_RANGE[1] * rise,
-                            lambda c: front_of(c).max(), "the chest"))
-    prog["chest_girth"] = chest
-    prog["chest_width"] = Breadth(chest.points)
+    hip_at = Level("sum", parts=(crotch, waist), weights=(1.0 - HIP_FRACTION, HIP_FRACTION))
+    rings, home = torso_band("hip_girth", _TRUNK, hip_at,
+                             crotch_h + HIP_FRACTION * (waist_h - crotch_h), "the hips")
+    prog["hip_girth"] = Band(rings, hip_at, None, "girth", int(rings[home]))
+    rings, home = torso_band("waist_girth", _TRUNK, waist, waist_h, "the waist")
+    prog["waist_girth"] = Band(rings, waist, None, "girth", int(rings[home]))
+    chest_at = Level("sum", parts=(waist, at_joint("neck")),
+                     weights=(1.0 - CHEST_FRACTION, CHEST_FRACTION))
+    rings, home = torso_band("chest_girth", _CHEST, chest_at,
+                             waist_h + CHEST_FRACTION * (neck_h - waist_h), "the chest")
+    prog["chest_girth"] = Band(rings, chest_at, None, "girth", int(rings[home]))
+    prog["chest_width"] = Band(rings, chest_at, None, "breadth", int(rings[home]))
 
-    # Back width as ANSUR's biacromial breadth: the shoulder joints' distance plus the
-    # acromions' reach outside them (a fraction of stature, so a scaled body scales).
-    prog["body_height"] = Height(Level("max", an.proxies.vertices(top)), floor)
-    prog["back_width"] = Sum((Distance(anchor["upper_arm_l"], anchor["upper_arm_r"]),
+    # Lengths: the joints' own distances and heights, and bony landmarks a fraction of stature
+    # from them (the acromions: ANSUR's biacromial breadth and acromion-radiale length).
+    prog["back_width"] = Sum((Distance(joint["upper_arm_l"], joint["upper_arm_r"]),
                               prog["body_height"]), weights=(1.0, 2.0 * ACROMION_OUTSIDE_SHOULDER))
-
-    # The mid-sagittal curves: the crotch curve from the waist in front to the waist behind
-    # (split at its lowest point), and the back's midline from the waist up to the neck joint.
-    n = sag_pts.shape[0]
-    crossing = _crossings(sag, sag_pts, sag_h, waist)
-    depth = [float(((1 - s) * sag_pts[k] + s * sag_pts[(k + 1) % n]) @ an.front)
-             for k, s in crossing]
-    front_c, back_c = crossing[int(np.argmax(depth))], crossing[int(np.argmin(depth))]
-    crotch_curve = _curve(an, sag, sag_pts, front_c, back_c, lambda q: an.h(q) < waist)
-    if crotch_curve is None:
-        raise LandmarkError(an.name, "front_lower_torso", "the mid-sagittal section has no "
-                                                          "curve under the waist, front to back")
-    prog["front_lower_torso"] = Curve(crotch_curve, "to_lowest")
-    prog["back_lower_torso"] = Curve(crotch_curve, "from_lowest")
-    for c1 in _crossings(sag, sag_pts, sag_h, neck_h):
-        spine = _curve(an, sag, sag_pts, back_c, c1,
-                       lambda q: (an.h(q) > waist) & (an.h(q) < neck_h))
-        if spine is not None:
-            prog["back_length"] = Curve(spine)
-            break
-    else:
-        raise LandmarkError(an.name, "back_length", "the mid-sagittal section has no curve up "
-                                                    "the back from the waist to the neck joint")
-
-    # Lengths.
-    waist_level = Level("mean", prog["waist_girth"].points)
-    prog["inside_leg"] = Height(Level("min", crotch_curve), floor)
-    prog["waist_knee_length"] = Height(waist_level, Level("anchor", anchor=anchor["calf_r"]))
-    prog["waist_height"] = Height(waist_level, floor)
-    prog["upper_arm_length"] = Sum((Distance(anchor["upper_arm_r"], anchor["forearm_r"]),
+    prog["inside_leg"] = Height(crotch, floor)
+    prog["waist_knee_length"] = Height(waist, at_joint("calf_r"))
+    prog["waist_height"] = Height(waist, floor)
+    prog["upper_arm_length"] = Sum((Distance(joint["upper_arm_r"], joint["forearm_r"]),
                                     prog["body_height"]), weights=(1.0, ACROMION_ABOVE_SHOULDER))
-    prog["forearm_length"] = Distance(anchor["forearm_r"], anchor["hand_r"])
-    prog["scye_length"] = Height(Level("anchor", anchor=anchor["neck"]),
-                                 Level("anchor", anchor=anchor["spine_top"]))
+    prog["forearm_length"] = Distance(joint["forearm_r"], joint["hand_r"])
+    prog["scye_length"] = Height(at_joint("neck"), at_joint("spine_top"))
     return _measurer(an, template, [prog[k] for k in KEYS])

@@ -1,28 +1,32 @@
-"""Measuring bodies from slice proxies, vectorised over N bodies (paper §3.5.1, eq. 6).
+"""Measuring bodies by rules that place each slice anew, vectorised over N bodies (§3.5.1).
 
 The analysis (`crowd.landmarks.analyse`) slices the template once and keeps every intersection
 point as the paper does (eq. 5): the cut edge (v_i, v_j) and where on it the plane crossed,
-here as the fraction r of the edge from v_i, so the point is `(1 - r) v_i + r v_j` (the paper's
-ratio |v_i - x| / |x - v_j| is r / (1 - r)). Measuring any deformed body is then interpolation
-on those proxies, never a new slice: `Measurer.measure` gathers the few thousand proxy vertices
-of N bodies, interpolates, and reduces each landmark to millimetres.
+as the fraction r of the edge from v_i (the paper's ratio |v_i - x| / |x - v_j| is r / (1 - r)).
+Unlike the paper's frozen proxies, a body is measured by the same rules that placed the
+template's slices, evaluated on the body itself: `Measurer.measure(positions, joints)` takes
+its vertices and the joints of its skeleton, and
 
-Every proxy is a fixed linear combination of template vertices, so a body that is moved,
-rotated or scaled measures exactly as its template does, or exactly scaled:
+- sets its levels and planes from its own joints, soles, crown and crotch (`Level`, `Plane`):
+  the waist 27% of the way from the hip joints to the neck joint, the thigh 1.8% of stature
+  below the crotch along the thigh bone, a wrist at the wrist joint, ...;
+- cuts each slice there from the template's slices kept round it (`Band`: a slice every
+  1.7 mm over the reach of the rule, `crowd.landmarks.BAND_STEP`): the one nearest the
+  body's plane is cut again by that plane on its own edges, the third edges of the triangles
+  it crosses and the edges at the same angle on its neighbours (`Measurer._cut`), which
+  gives the body's own section there, as a fresh slice of its mesh would;
+- reads lengths between joints from the joints (`Distance`), and curves between two levels
+  from the mid-sagittal section (`Curve`, whose stretches are clipped at the body's levels).
 
-- *edge points* (i, j, r), the paper's proxies; a single vertex is (i, i, 0);
-- *cut points* (a, b, s): the point at fraction s between edge points a and b, where a second
-  plane cuts an open curve between two of its points (the ends of the crotch and back curves);
-- *joint anchors*: affine combinations (weights summing to 1) of the vertices around a joint
-  that reproduce its bind-pose position exactly. Lengths between joints and each body's axes
-  (up: feet to head; left: across the hips and shoulders, as `crowd.rig` finds them) come from
-  anchors, so measuring needs vertex positions only, never a skeleton.
+So a body measures what a fresh analysis of its own mesh (`crowd measure` of a written
+avatar, which knows nothing of the template) measures: the two run the same rules. A body
+that is moved, rotated or scaled, skeleton with it, measures exactly as its template does,
+or exactly scaled.
 
 Girths are what a tape measures: the perimeter of the convex hull of the slice points in the
 slice's plane (`convex_hull_perimeter`); the plain polygon perimeter (eq. 6) is available with
-`girth="polygon"`. A deformed body's slice plane is the one through its interpolated points with
-Newell's normal (the loop's area-weighted normal; for a loop around a limb it is the limb's
-axis), so the plane moves and tilts with the body and needs no skeleton.
+`girth="polygon"`. Each body's frame: up from the feet joints to the head joint, left across the
+hip and shoulder joints, as `crowd.rig` finds a template's.
 
 Arrays are laid out coordinate- and point-major internally ((3, P, N): per coordinate, one
 row of N bodies per point), which keeps every step a plain array operation over N bodies at
@@ -566,30 +570,88 @@ class Landmark:
 
 @dataclass(frozen=True)
 class Level:
-    """A height on the body: proxy points reduced by 'max' | 'min' | 'mean' along the body's
-    up axis, or one joint anchor ('anchor' with `anchor` its row)."""
+    """A height along the body's up axis, metres: 'max' | 'min' | 'mean' of proxy points'
+    heights (`points`), 'joint' a joint's (`joint`, its row in `Measurer.joints`), or 'sum',
+    sum_k weights[k] parts[k] of other levels (a fraction of the way between two, say)."""
 
     reduce: str
     points: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    anchor: int = -1
+    joint: int = -1
+    parts: tuple = ()
+    weights: tuple = ()
+
+
+@dataclass(frozen=True)
+class Ring:
+    """A closed slice loop of the template: points (K,) int64 proxy points in loop order
+    (counter-clockwise about the plane normal), hint (K,) bool its hull vertices, third (K,)
+    int64 proxy points whose edges are the third edge of each triangle the loop crosses (from
+    point k to k + 1): the strip of triangles in which a body's rule cuts it anew; angle (K,)
+    each point's angle round the slice's axis, the same for every ring of a band (where a
+    band's neighbouring rings lend their edges)."""
+
+    points: np.ndarray
+    hint: np.ndarray
+    third: np.ndarray
+    angle: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+@dataclass(frozen=True)
+class Plane:
+    """Where a ring is cut on each body: through the affine combination `at` of joints
+    ((row, weight), ...), or through the ring's own centroid where `at` is empty; normal to
+    the sum of the unit directions of the joint pairs `normal` ((a, b): from a to b), or to the
+    body's up where it is empty."""
+
+    at: tuple = ()
+    normal: tuple = ()
 
 
 @dataclass(frozen=True)
 class Girth:
-    """A closed slice loop: points (K,) int64 proxy points in loop order (counter-clockwise
-    about the plane normal), hint (K,) bool its hull vertices on the template."""
+    """The tape girth of one ring (`Measurer.rings`) that the deformation carries with it (a
+    slice at a joint, at a bone's midpoint or at an extremum of its limb's profile), cut on
+    each body by the plane its rule places there (`plane`)."""
 
-    points: np.ndarray
-    hint: np.ndarray
+    ring: int
+    plane: Plane
+
+
+@dataclass(frozen=True)
+class Band:
+    """A slice whose place a rule sets anew on every body: the girth ('girth') or the
+    left-right extent ('breadth') of the slice at the rule's target, cut from the template's
+    slices `rings` (R,) ring ids, in order of position: the two rings round the target (beyond
+    the band, its two end rings) are each cut by the target's plane and their values
+    interpolated linearly in position.
+
+    at : the rule: a level, or (with `along`) a fixed fraction of the bone. along : None for
+        horizontal slices, whose position is their mean height and whose target is the
+        level; or (a, b) joint rows for slices perpendicular to the bone a -> b, whose
+        position is the fraction of the way from a to b at their centroid and whose target
+        is the fraction at which the bone reaches the level (or the fraction itself).
+    home : the ring at the template's own target (the slice the template is measured on).
+    """
+
+    rings: np.ndarray
+    at: Level | float
+    along: tuple[int, int] | None
+    measure: str
+    home: int
 
 
 @dataclass(frozen=True)
 class Curve:
-    """An open slice curve: points (K,) int64 in order. part: 'whole', 'to_lowest' (from the
-    first point to the lowest along up) or 'from_lowest' (from the lowest to the last)."""
+    """An open slice curve, points (K,) int64 in order, measured between heights: the length
+    of its stretches whose height lies between `bottom` and `top` (None: unbounded), of the
+    whole curve ('whole'), of the part before its lowest point ('to_lowest') or after it
+    ('from_lowest'). home : the points of it that the template's own heights keep."""
 
     points: np.ndarray
     part: str = "whole"
+    bottom: Level | None = None
+    top: Level | None = None
+    home: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 @dataclass(frozen=True)
@@ -602,17 +664,10 @@ class Height:
 
 @dataclass(frozen=True)
 class Distance:
-    """Straight distance between two joint anchors (rows a, b)."""
+    """Straight distance between two joints (rows a, b of `Measurer.joints`)."""
 
     a: int
     b: int
-
-
-@dataclass(frozen=True)
-class Breadth:
-    """Extent of proxy points (K,) int64 along the body's left axis."""
-
-    points: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -625,16 +680,106 @@ class Sum:
     weights: tuple
 
 
-Program = Girth | Curve | Height | Distance | Breadth | Sum
+Program = Girth | Band | Curve | Height | Distance | Sum
+# A band's rings this many away lend their edges where a body's plane leaves a ring's strip.
+NEIGHBOURS = (1, -1, 2, -2, 3, -3, 4, -4)
+# Slots per ring whose template points place it when a body's ring is looked for.
+PLACE_POINTS = 16
+# hull_hints' key of the ring a band's kept hull belongs to, less the band's program index.
+BAND_RING = -1000
+# Joints every body's frame is taken from: up from the feet to the head, left across the hips
+# and the shoulders (as `crowd.rig` finds the template's).
+FRAME_JOINTS = ("head", "foot_l", "foot_r", "thigh_l", "thigh_r", "upper_arm_l", "upper_arm_r")
 
 
-def _program_points(prog: Program) -> list[np.ndarray]:
+def _level_points(lv: Level | float | None) -> list[np.ndarray]:
+    if not isinstance(lv, Level):
+        return []
+    return [lv.points] + [p for part in lv.parts for p in _level_points(part)]
+
+
+def _level_joints(lv: Level | float | None) -> list[int]:
+    if not isinstance(lv, Level):
+        return []
+    return [lv.joint] * (lv.reduce == "joint") + [j for part in lv.parts
+                                                  for j in _level_joints(part)]
+
+
+def _program_points(prog: Program, rings: tuple[Ring, ...]) -> list[np.ndarray]:
     """The proxy points a program reads."""
+    if isinstance(prog, Girth):
+        return [rings[prog.ring].points, rings[prog.ring].third]
+    if isinstance(prog, Band):
+        return ([p for r in prog.rings for p in (rings[r].points, rings[r].third)]
+                + _level_points(prog.at))
+    if isinstance(prog, Curve):
+        return [prog.points] + _level_points(prog.bottom) + _level_points(prog.top)
     if isinstance(prog, Height):
-        return [lv.points for lv in (prog.top, prog.bottom)]
+        return _level_points(prog.top) + _level_points(prog.bottom)
     if isinstance(prog, Sum):
-        return [p for part in prog.parts for p in _program_points(part)]
-    return [prog.points] if hasattr(prog, "points") else []
+        return [p for part in prog.parts for p in _program_points(part, rings)]
+    return []
+
+
+def _program_joints(prog: Program) -> list[int]:
+    if isinstance(prog, Girth):
+        return [j for j, _ in prog.plane.at] + [j for pair in prog.plane.normal for j in pair]
+    if isinstance(prog, Band):
+        return _level_joints(prog.at) + list(prog.along or ())
+    if isinstance(prog, Curve):
+        return _level_joints(prog.bottom) + _level_joints(prog.top)
+    if isinstance(prog, Height):
+        return _level_joints(prog.top) + _level_joints(prog.bottom)
+    if isinstance(prog, Distance):
+        return [prog.a, prog.b]
+    if isinstance(prog, Sum):
+        return [j for part in prog.parts for j in _program_joints(part)]
+    return []
+
+
+def _nearest_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """For each angle of a (K,), the index of the nearest angle of b (M,), round the circle."""
+    order = np.argsort(b)
+    s = b[order]
+    ext = np.concatenate([s[-1:] - 2 * np.pi, s, s[:1] + 2 * np.pi])
+    idx = np.concatenate([order[-1:], order, order[:1]])
+    at = np.clip(np.searchsorted(ext, a), 1, ext.size - 1)
+    before = np.abs(a - ext[at - 1]) <= np.abs(ext[at] - a)
+    return idx[np.where(before, at - 1, at)]
+
+
+class _Body:
+    """One chunk of n bodies, coordinate- and point-major: proxy points pts (3, P, n), joints
+    (3, A, n), the body axes up and left (3, n), heights of the points (P, n) and of the
+    joints (A, n) along up, and the levels and ring values found so far."""
+
+    def __init__(self, m: Measurer, xs: np.ndarray):
+        u = m.vertices.shape[0]
+        self.xs = np.ascontiguousarray(xs[:, :u])
+        self.flat = self.xs.reshape(3, -1)
+        self.pts = m._points(self.xs)
+        self.joints = xs[:, u:]
+        j = {name: self.joints[:, k] for k, name in enumerate(m.joint_names)}
+        up = j["head"] - 0.5 * (j["foot_l"] + j["foot_r"])
+        up /= np.sqrt((up * up).sum(axis=0))
+        lat = j["thigh_l"] - j["thigh_r"] + j["upper_arm_l"] - j["upper_arm_r"]
+        lat -= (lat * up).sum(axis=0) * up
+        self.up, self.left = up, lat / np.sqrt((lat * lat).sum(axis=0))
+        self.height = np.einsum("dpn,dn->pn", self.pts, up)
+        self.vertex_height = np.einsum("dun,dn->un", self.xs, up)
+        self.joint_height = np.einsum("dan,dn->an", self.joints, up)
+        self.levels: dict[int, np.ndarray] = {}
+        self.values: dict[tuple[int, str], np.ndarray] = {}
+        self.slices: dict[int, np.ndarray] = {}     # program -> its slice points (3, K, n)
+
+    def gather(self, rows: np.ndarray, bodies: np.ndarray | None = None) -> np.ndarray:
+        """Vertex rows[..., m] of body bodies[m] (rows (K, n): body m's row k; by default
+        body m is column m): (3, ...) positions. One flat take per call: a two-array fancy
+        index into (3, U, n) is 3x slower."""
+        n = self.xs.shape[2]
+        at = np.arange(rows.shape[-1]) if bodies is None else bodies
+        return np.take(self.flat, (rows * n + at).ravel(), axis=1, mode="clip").reshape(
+            3, *rows.shape)
 
 
 @dataclass
@@ -642,57 +787,91 @@ class Measurer:
     """The landmarks of one template as proxies; measures any number of deformed copies.
 
     Built once per template by `crowd.landmarks.analyse`. Arrays index the template's vertices
-    only through `vertices`; everything else indexes into it or into the proxy points.
+    only through `vertices` and its joints only through `joints`; everything else indexes
+    into those or into the proxy points. A body is given as its positions and its joints (the
+    skeleton it is bound to); every rule that places a slice is evaluated on it anew.
 
     template : the template's name, for messages.
-    num_vertices : V of the template.
+    num_vertices : V of the template; num_joints : J, its skin joints.
     landmarks : the 21 Landmark records, in `keys` order (Table 1 order).
     programs : one measuring program per landmark.
     vertices : (U,) int64 template vertices the proxies read (sorted).
+    joints : (A,) int64 skin joints the programs read; joint_names : their rig roles (A,),
+        FRAME_JOINTS among them.
     edge_ij : (E, 2) int64 the two ends of each edge point, as rows into `vertices`.
-    edge_r : (E,) float64 fraction along the edge from its first end.
-    cut_ab : (C, 2) int64 the two edge points each cut point lies between.
-    cut_s : (C,) float64 fraction from the first. Proxy point p < E is edge point p, p >= E is
-        cut point p - E.
-    anchor_index : (A, M) int64 rows into `vertices`; anchor_weight : (A, M) float64, each row
-        summing to 1 (padded with weight 0 on the row's first vertex).
-    anchor_names : A joint roles ('head', 'foot_l', ...).
+    edge_r : (E,) float64 fraction along the edge from its first end: proxy point p is
+        (1 - r) v_i + r v_j of its edge (i, j).
+    rings : the slice loops that Girth and Band programs measure.
     values : (21,) float64 the template's own measurements, mm.
     """
 
     template: str
     num_vertices: int
+    num_joints: int
     landmarks: tuple[Landmark, ...]
     programs: tuple[Program, ...]
     vertices: np.ndarray
+    joints: np.ndarray
+    joint_names: tuple[str, ...]
     edge_ij: np.ndarray
     edge_r: np.ndarray
-    cut_ab: np.ndarray
-    cut_s: np.ndarray
-    anchor_index: np.ndarray
-    anchor_weight: np.ndarray
-    anchor_names: tuple[str, ...]
+    rings: tuple[Ring, ...]
     values: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    _tables: dict = field(default_factory=dict, repr=False, compare=False)
+    _direct: np.ndarray = field(init=False, repr=False, compare=False)
+    _slot: np.ndarray = field(init=False, repr=False, compare=False)
+    _index: dict = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         # Measuring takes with mode="clip" (numpy's bounds check per index halves a gather's
         # speed), so every index is checked here, once.
         u, e = self.vertices.shape[0], self.edge_r.shape[0]
-        points = [p for prog in self.programs for p in _program_points(prog)]
-        for name, idx, size in (("edge_ij", self.edge_ij, u), ("cut_ab", self.cut_ab, e),
-                                ("anchor_index", self.anchor_index, u),
+        rings = [r for prog in self.programs if isinstance(prog, Girth | Band)
+                 for r in ([prog.ring] if isinstance(prog, Girth) else
+                           [*prog.rings, prog.home])]
+        if rings and (min(rings) < 0 or max(rings) >= len(self.rings)):
+            raise MeasureError(f"{self.template}: program rings must index [0, "
+                               f"{len(self.rings)}), got [{min(rings)}, {max(rings)}]")
+        points = [p for prog in self.programs for p in _program_points(prog, self.rings)]
+        points += [r.points for r in self.rings]
+        joints = [j for prog in self.programs for j in _program_joints(prog)]
+        for name, idx, size in (("edge_ij", self.edge_ij, u),
                                 ("program points", np.concatenate(points or [np.zeros(0, int)]),
-                                 e + self.cut_s.shape[0])):
+                                 e),
+                                ("program joints", np.array(joints, dtype=np.int64),
+                                 self.joints.shape[0]),
+                                ("joints", self.joints, self.num_joints)):
             if idx.size and (idx.min() < 0 or idx.max() >= size):
                 raise MeasureError(f"{self.template}: {name} must index [0, {size}), got "
                                    f"[{idx.min()}, {idx.max()}]")
+        direct = [p for prog in self.programs if not isinstance(prog, Girth | Band)
+                  for p in _program_points(prog, self.rings)]
+        direct += [p for prog in self.programs if isinstance(prog, Band)
+                   for p in _level_points(prog.at)]
+        direct += [self.rings[prog.ring].points for prog in self.programs
+                   if isinstance(prog, Girth)]
+        self._direct = np.unique(np.concatenate(direct or [np.zeros(0, np.int64)]))
+        self._slot = np.full(e, -1, dtype=np.int64)
+        self._slot[self._direct] = np.arange(self._direct.size)
+        self._index = {id(prog): k for k, prog in enumerate(self.programs)}
+        missing = [r for r in FRAME_JOINTS if r not in self.joint_names]
+        if missing or len(self.joint_names) != self.joints.shape[0]:
+            raise MeasureError(f"{self.template}: joint_names must name every row of joints "
+                               f"and the frame joints {', '.join(FRAME_JOINTS)}; missing "
+                               f"{', '.join(missing) or 'none'}")
 
     @property
     def keys(self) -> tuple[str, ...]:
         return tuple(lm.key for lm in self.landmarks)
 
-    def anchor(self, role: str) -> int:
-        return self.anchor_names.index(role)
+    @property
+    def rows(self) -> int:
+        """Rows of a body's proxy input: the U proxy vertices, then the A joints."""
+        return self.vertices.shape[0] + self.joints.shape[0]
+
+    def joint(self, role: str) -> int:
+        """Row of a rig role in `joints`."""
+        return self.joint_names.index(role)
 
     def as_dict(self, values: np.ndarray) -> dict[str, float]:
         """(21,) values (one body) -> {key: mm}."""
@@ -702,44 +881,95 @@ class Measurer:
                                f"{len(self.landmarks)} landmarks")
         return {k: float(x) for k, x in zip(self.keys, v, strict=True)}
 
-    def measure(self, positions: np.ndarray, girth: str = "hull") -> np.ndarray:
+    def home_points(self, key: str) -> np.ndarray:
+        """(K,) proxy point ids of what the template itself is measured on for `key`: its
+        ring (a Band's home ring) or the stretch of its curve within the curve's heights."""
+        prog = self.programs[self.keys.index(key)]
+        if isinstance(prog, Girth):
+            return self.rings[prog.ring].points
+        if isinstance(prog, Band):
+            return self.rings[prog.home].points
+        if isinstance(prog, Curve):
+            return prog.home
+        raise MeasureError(f"{self.template}: {key} is not measured on the surface")
+
+    def proxy_rows(self, positions: np.ndarray, joints: np.ndarray) -> np.ndarray:
+        """Positions (N, V, 3) and skin-joint positions (N, J, 3) (or one body's (V, 3) and
+        (J, 3)) -> the (N, U + A, 3) rows `measure_proxies` takes."""
+        p, j = np.asarray(positions), np.asarray(joints)
+        if p.ndim == 2:
+            p = p[None]
+        if j.ndim == 2:
+            j = j[None]
+        if p.ndim != 3 or p.shape[1:] != (self.num_vertices, 3):
+            raise MeasureError(f"{self.template}: positions are {p.shape}, expected "
+                               f"(N, {self.num_vertices}, 3) or ({self.num_vertices}, 3)")
+        if j.shape[1:] != (self.num_joints, 3) or j.shape[0] not in (1, p.shape[0]):
+            raise MeasureError(f"{self.template}: joints are {np.asarray(joints).shape}, "
+                               f"expected ({p.shape[0]}, {self.num_joints}, 3) or "
+                               f"({self.num_joints}, 3): the bodies' bind-pose joints")
+        j = np.broadcast_to(j, (p.shape[0], *j.shape[1:]))
+        dtype = np.result_type(p.dtype, j.dtype)
+        return np.concatenate([p[:, self.vertices], j[:, self.joints]], axis=1).astype(
+            dtype, copy=False)
+
+    def measure(self, positions: np.ndarray, joints: np.ndarray, girth: str = "hull"
+                ) -> np.ndarray:
         """Measure bodies that are deformed copies of the template (same vertex order).
 
         positions : (N, V, 3) or (V, 3) float32/float64, metres, in the template's vertex order.
+        joints : (N, J, 3) or (J, 3) the bodies' bind-pose skin-joint positions (one skeleton
+            may serve all N).
         girth : 'hull' (what a tape measures) or 'polygon' (the slice's plain perimeter, eq. 6).
         Returns (N, 21) float64 millimetres in `keys` order ((21,) for one (V, 3) body).
         Computed in the input's precision (float32: about 1e-7 relative).
         """
-        p = np.asarray(positions)
-        one = p.ndim == 2
-        if one:
-            p = p[None]
-        if p.ndim != 3 or p.shape[1:] != (self.num_vertices, 3):
-            raise MeasureError(f"{self.template}: positions are {p.shape}, expected "
-                               f"(N, {self.num_vertices}, 3) or ({self.num_vertices}, 3)")
-        out = self.measure_proxies(p[:, self.vertices], girth=girth)
+        one = np.asarray(positions).ndim == 2
+        out = self.measure_proxies(self.proxy_rows(positions, joints), girth=girth)
         return out[0] if one else out
 
+    def slices(self, positions: np.ndarray, joints: np.ndarray) -> dict[str, np.ndarray]:
+        """One body's slices as measured: {key: (K, 3) points} for every girth and breadth,
+        cut where the body's own rules place them (a point may repeat: a slot whose edges
+        the plane missed copies its neighbour's). positions (V, 3), joints (J, 3)."""
+        rows = self.proxy_rows(positions, joints)
+        b = _Body(self, np.ascontiguousarray(np.transpose(rows, (2, 1, 0))))
+        for prog in self.programs:
+            self._run(prog, b, "hull", {})
+        return {self.keys[k]: p[:, :, 0].T for k, p in b.slices.items()}
+
     def hull_hints(self, n: int) -> dict[int, np.ndarray]:
-        """Per-body hull hints for `measure_proxies`: {landmark column: (n, K) bool}, every
-        girth's template hull for each of n bodies."""
-        return {k: np.repeat(p.hint[None], n, axis=0) for k, p in enumerate(self.programs)
-                if isinstance(p, Girth)}
+        """Per-body hull hints for `measure_proxies`: {ring id: (n, K) bool}, the template
+        hull of every Girth's ring for each of n bodies (a Band's rings are tried with the
+        template's, which a body whose rule moves its slice shares with the others)."""
+        out = {}
+        for k, p in enumerate(self.programs):
+            if isinstance(p, Girth):
+                hint = self._strip((p.ring,))["hint"][0]
+                out[p.ring] = np.repeat(hint[None], n, axis=0)
+            elif isinstance(p, Band) and p.measure == "girth":
+                # A band's hint is the hull on the ring a body was last cut on (key
+                # BAND_RING - k), of which its hull is kept (key -1 - k).
+                tab = self._strip(tuple(int(r) for r in p.rings))
+                home = list(p.rings).index(p.home)
+                out[-1 - k] = np.repeat(tab["hint"][home][None], n, axis=0)
+                out[BAND_RING - k] = np.full(n, home, dtype=np.int64)
+        return out
 
     def measure_proxies(self, proxy_positions: np.ndarray, girth: str = "hull",
                         hulls: dict[int, np.ndarray] | None = None) -> np.ndarray:
-        """`measure` on the proxy vertices alone: (N, U, 3) positions of `vertices` -> (N, 21)
-        mm. What a fitting loop deforms and measures instead of whole bodies.
+        """`measure` on the proxy rows alone: (N, U + A, 3), positions of `vertices` then of
+        `joints` (`proxy_rows`) -> (N, 21) mm. What a fitting loop deforms and measures
+        instead of whole bodies.
 
-        hulls : optional per-body hints (`hull_hints`), each body's girth hulls from an
+        hulls : optional per-body hints (`hull_hints`), each body's slice hulls from an
             earlier measurement of a similar body (a fit's previous step), tried instead of
-            the template's; overwritten with this measurement's. Only the time depends on
-            them.
+            the template's; updated with this measurement's. Only the time depends on them.
         """
         x = np.asarray(proxy_positions)
-        if x.ndim != 3 or x.shape[1:] != (self.vertices.shape[0], 3):
+        if x.ndim != 3 or x.shape[1:] != (self.rows, 3):
             raise MeasureError(f"{self.template}: proxy positions are {x.shape}, expected "
-                               f"(N, {self.vertices.shape[0]}, 3) (positions[:, vertices])")
+                               f"(N, {self.rows}, 3) (proxy_rows)")
         dtype = np.float32 if x.dtype == np.float32 else np.float64
         return self._measure_chunks(x.shape[0], lambda lo, hi: _point_major(x[lo:hi], dtype),
                                     girth, hulls)
@@ -747,22 +977,21 @@ class Measurer:
     def measure_combinations(self, weights: np.ndarray, shapes: np.ndarray,
                              girth: str = "hull", hulls: dict[int, np.ndarray] | None = None
                              ) -> np.ndarray:
-        """`measure_proxies` on proxies that mix fixed shapes: body n's proxy vertices are
+        """`measure_proxies` on proxies that mix fixed shapes: body n's proxy rows are
         sum_c weights[n, c] shapes[:, :, c] (a deformation linear in its coefficients, the
         template's positions one of the shapes).
 
-        weights : (N, C) float; shapes : (3, U, C) float, coordinate- and point-major, the
+        weights : (N, C) float; shapes : (3, U + A, C) float, coordinate- and point-major, the
             layout measuring works in. Each chunk of bodies is then one matrix product, with
             nothing to transpose (building (N, U, 3) and transposing it cost 3.5x more).
         Computed in the precision of `shapes`; the rest as `measure_proxies`.
         """
         w = np.asarray(weights)
         s = np.asarray(shapes)
-        if s.ndim != 3 or s.shape[:2] != (3, self.vertices.shape[0]) or w.ndim != 2 \
+        if s.ndim != 3 or s.shape[:2] != (3, self.rows) or w.ndim != 2 \
                 or w.shape[1] != s.shape[2]:
             raise MeasureError(f"{self.template}: weights {w.shape} and shapes {s.shape} do "
-                               f"not combine: expected (N, C) and "
-                               f"(3, {self.vertices.shape[0]}, C)")
+                               f"not combine: expected (N, C) and (3, {self.rows}, C)")
         dtype = np.float32 if s.dtype == np.float32 else np.float64
         flat = np.ascontiguousarray(s.reshape(-1, s.shape[2]), dtype=dtype)
         w = w.astype(dtype, copy=False)
@@ -772,18 +1001,24 @@ class Measurer:
 
     def _measure_chunks(self, n: int, chunk_of, girth: str,
                         hulls: dict[int, np.ndarray] | None) -> np.ndarray:
-        """(n, 21) mm for n bodies whose point-major proxies chunk_of(lo, hi) gives (3, U,
-        hi - lo), measured chunk by chunk on a thread per core."""
+        """(n, 21) mm for n bodies whose point-major proxy rows chunk_of(lo, hi) gives (3,
+        U + A, hi - lo), measured chunk by chunk on a thread per core."""
         if girth not in GIRTH_MODES:
             raise MeasureError(f"girth must be one of {GIRTH_MODES}, got {girth!r}")
         out = np.zeros((n, len(self.programs)))
         if hulls is not None:
+            want = {k: h.shape[1:] for k, h in self.hull_hints(0).items()}
             for k, h in hulls.items():
-                prog = self.programs[k]
-                if not isinstance(prog, Girth) or h.shape != (n, prog.points.shape[0]):
-                    raise MeasureError(f"{self.template}: hull hints for column {k} must be "
-                                       f"(N, K) bool of a girth (hull_hints)")
-        step = max(1, CHUNK_POINTS // max(1, self.vertices.shape[0] + self.edge_r.shape[0]))
+                if k not in want or h.shape != (n, *want[k]):
+                    raise MeasureError(f"{self.template}: hull hint {k} must be "
+                                       f"{(n, *want.get(k, ()))} as hull_hints gives it")
+        # A body's points in a chunk: its rows, the points levels and curves read, and the
+        # two ends of the strip edges of the one ring each slice is cut from.
+        width = self.rows + self._direct.size + sum(
+            3 * self._strip(tuple(int(r) for r in p.rings) if isinstance(p, Band)
+                            else (p.ring,))["ea"].shape[1]
+            for p in self.programs if isinstance(p, Girth | Band))
+        step = max(1, CHUNK_POINTS // width)
         workers = _cores()
         # Enough chunks for every core, where the bodies allow it.
         step = min(step, max(MIN_CHUNK_BODIES, -(-n // workers)))
@@ -808,11 +1043,12 @@ class Measurer:
     # -- evaluation on one chunk, coordinate- and point-major (3, ..., n) --------------------
 
     def _points(self, xs: np.ndarray) -> np.ndarray:
-        """(3, U, n) proxy vertices -> (3, P, n) proxy points (edge points, then cut points)."""
-        e_count, n = self.edge_r.shape[0], xs.shape[2]
-        pts = np.zeros((3, e_count + self.cut_s.shape[0], n), dtype=xs.dtype)
-        r = self.edge_r.astype(xs.dtype)[:, None]
-        i, j = self.edge_ij[:, 0], self.edge_ij[:, 1]
+        """(3, U, n) proxy vertices -> (3, D, n) the proxy points levels and curves read
+        (`_slot` maps a point to its row; rings are cut from their edges' ends instead)."""
+        e_count, n = self._direct.size, xs.shape[2]
+        pts = np.zeros((3, e_count, n), dtype=xs.dtype)
+        r = self.edge_r[self._direct].astype(xs.dtype)[:, None]
+        i, j = self.edge_ij[self._direct, 0], self.edge_ij[self._direct, 1]
         # In blocks of edges whose ends stay in cache between gathering and interpolating:
         # whole, the ends are 20 MB of memory traffic for 542 bodies (blocks: 2x faster).
         step = max(8, BLOCK_ELEMENTS // n)
@@ -823,21 +1059,7 @@ class Measurer:
             np.subtract(np.take(xs, j[lo:hi], axis=1, mode="clip"), a, out=e)
             e *= r[lo:hi]
             e += a
-        # Cut points between edge points, taken from the whole array (a take from the view of
-        # its edge points would copy that first).
-        c = np.take(pts, self.cut_ab[:, 0], axis=1, mode="clip")
-        c += self.cut_s.astype(xs.dtype)[:, None] * (np.take(pts, self.cut_ab[:, 1], axis=1,
-                                                             mode="clip") - c)
-        pts[:, e_count:] = c
         return pts
-
-    def _anchors(self, xs: np.ndarray) -> np.ndarray:
-        """(3, U, n) -> (3, A, n) joint anchors: sum_m w[a, m] x[index[a, m]], accumulated in
-        float64 (summed across rows; see `_sum`)."""
-        w = self.anchor_weight
-        a = np.take(xs, self.anchor_index.ravel(), axis=1, mode="clip")
-        return np.einsum("damn,am->dan", a.reshape(3, *w.shape, xs.shape[2]), w,
-                         dtype=np.float64, casting="same_kind").astype(xs.dtype, copy=False)
 
     @staticmethod
     def _rows(a: np.ndarray, ids: np.ndarray) -> np.ndarray:
@@ -849,58 +1071,273 @@ class Measurer:
 
     def _measure_chunk(self, xs: np.ndarray, girth: str, hulls: dict[int, np.ndarray]
                        ) -> np.ndarray:
-        pts = self._points(xs)
-        anc = self._anchors(xs)
-        up = anc[:, self.anchor("head")] - 0.5 * (anc[:, self.anchor("foot_l")]
-                                                  + anc[:, self.anchor("foot_r")])
-        up /= np.sqrt((up * up).sum(axis=0))
-        lat = (anc[:, self.anchor("thigh_l")] - anc[:, self.anchor("thigh_r")]
-               + anc[:, self.anchor("upper_arm_l")] - anc[:, self.anchor("upper_arm_r")])
-        lat -= (lat * up).sum(axis=0) * up
-        left = lat / np.sqrt((lat * lat).sum(axis=0))                 # (3, n)
-        height = np.einsum("dpn,dn->pn", pts, up)                     # (P, n) along up
+        body = _Body(self, xs)
         out = np.zeros((xs.shape[2], len(self.programs)))
         for k, prog in enumerate(self.programs):
-            out[:, k] = self._run(prog, pts, anc, height, up, left, girth, hulls.get(k))
+            out[:, k] = self._run(prog, body, girth, hulls)
         return out * MM_PER_M
 
-    def _level(self, lv: Level, anc: np.ndarray, height: np.ndarray,
-               up: np.ndarray) -> np.ndarray:
-        if lv.reduce == "anchor":
-            return (anc[:, lv.anchor] * up).sum(axis=0)
-        h = self._rows(height, lv.points)
-        if lv.reduce == "mean":
-            return _sum(h) / h.shape[0]
-        return {"max": h.max, "min": h.min}[lv.reduce](axis=0)
+    def _level(self, lv: Level, b: _Body) -> np.ndarray:
+        key = id(lv)
+        if key not in b.levels:
+            if lv.reduce == "joint":
+                v = b.joint_height[lv.joint]
+            elif lv.reduce == "sum":
+                v = sum(w * self._level(p, b) for w, p in zip(lv.weights, lv.parts,
+                                                              strict=True))
+            else:
+                h = self._rows(b.height, self._slot[lv.points])
+                v = (_sum(h) / h.shape[0] if lv.reduce == "mean"
+                     else {"max": h.max, "min": h.min}[lv.reduce](axis=0))
+            b.levels[key] = v
+        return b.levels[key]
 
-    def _run(self, prog: Program, pts: np.ndarray, anc: np.ndarray, height: np.ndarray,
-             up: np.ndarray, left: np.ndarray, girth: str, hull: np.ndarray | None
+    def _plane(self, plane: Plane, ring: Ring, b: _Body) -> tuple[np.ndarray, np.ndarray]:
+        """A Girth's plane on every body: origin and unit normal (3, n)."""
+        if plane.at:
+            origin = sum(w * b.joints[:, j] for j, w in plane.at)
+        else:
+            origin = (_sum(np.swapaxes(self._rows(b.pts, self._slot[ring.points]), 0, 1))
+                      / ring.points.size)
+        if plane.normal:
+            normal = 0.0
+            for a, c in plane.normal:
+                d = b.joints[:, c] - b.joints[:, a]
+                normal = normal + d / np.sqrt((d * d).sum(axis=0))
+        else:
+            normal = b.up
+        return origin, normal / np.sqrt((normal * normal).sum(axis=0))
+
+    def _strip(self, rings: tuple[int, ...]) -> dict[str, np.ndarray]:
+        """Rings as padded tables (R, K) (padded with copies of each ring's first point): the
+        ends (rows into `vertices`) of each cut edge e_k and of the third edge t_k of the
+        triangle from point k to k + 1, the template's fractions on the cut edges, the
+        template hulls, each slot's previous slot in its own ring, and a few slots evenly
+        round each ring, whose template points place it."""
+        if rings not in self._tables:
+            k = max(self.rings[r].points.size for r in rings)
+            cut = np.zeros((len(rings), k), dtype=np.int64)
+            third = np.zeros((len(rings), k), dtype=np.int64)
+            hint = np.zeros((len(rings), k), dtype=bool)
+            prev = np.zeros((len(rings), k), dtype=np.int64)
+            place = np.zeros((len(rings), PLACE_POINTS), dtype=np.int64)
+            for i, r in enumerate(rings):
+                ring = self.rings[r]
+                n = ring.points.size
+                cut[i], third[i] = ring.points[0], ring.third[0]
+                cut[i, :n], third[i, :n] = ring.points, ring.third
+                hint[i, :n] = ring.hint
+                prev[i, :n] = np.roll(np.arange(n), 1)
+                place[i] = cut[i, np.linspace(0, n, PLACE_POINTS, endpoint=False).astype(int)]
+            ends, tends, pends = self.edge_ij[cut], self.edge_ij[third], self.edge_ij[place]
+            pt = np.take_along_axis(tends, prev[..., None], axis=1)
+            # The edges a slot falls back on, in order: the third edges beside it, then ...
+            tab = {"ea": ends[..., 0], "ec": ends[..., 1], "r": self.edge_r[cut],
+                   "hint": hint, "pa": pends[..., 0], "pc": pends[..., 1],
+                   "pr": self.edge_r[place],
+                   "spare": [(pt[..., 0], pt[..., 1]), (tends[..., 0], tends[..., 1])]}
+            # ... each slot's nearest cut edge, by angle, in the rings NEIGHBOURS away.
+            for d in NEIGHBOURS:
+                near = np.zeros((len(rings), k), dtype=np.int64)
+                for i, r in enumerate(rings):
+                    a, o = self.rings[r], self.rings[rings[min(max(i + d, 0), len(rings) - 1)]]
+                    near[i] = a.points[0]
+                    near[i, :a.points.size] = o.points[_nearest_angle(a.angle, o.angle)]
+                e = self.edge_ij[near]
+                tab["spare"].append((e[..., 0], e[..., 1]))
+            self._tables[rings] = tab
+        return self._tables[rings]
+
+    def _cut_some(self, tab: dict[str, np.ndarray], rows: np.ndarray, bodies: np.ndarray,
+                  b: _Body, origin: np.ndarray, normal: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """`_cut` of the bodies `bodies` (m,) alone: rows, origin and normal are theirs."""
+        return self._cut(tab, rows, b, origin, normal, bodies)
+
+    def _cut(self, tab: dict[str, np.ndarray], rows: np.ndarray, b: _Body, origin: np.ndarray,
+             normal: np.ndarray, bodies: np.ndarray | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """Ring rows[n] of `tab` cut anew on each body n by its plane (origin, normal (3, n)):
+        (3, K, n) points and (K, n) hint. Slot k holds the plane's crossing of e_k or, where
+        the plane has moved past one of its ends, of the third edge t_(k-1) or t_k beside it
+        (a plane crosses two of a triangle's three edges), or, where the deformation tilted
+        the slice out of its strip, of the edge at the same angle on a neighbouring ring;
+        with none of them crossed, a copy of the crossing last met before it round the ring
+        (which the hull ignores)."""
+        off = (origin * normal).sum(axis=0)
+        at = np.arange(rows.size) if bodies is None else bodies             # body of column m
+        pa = b.gather(tab["ea"][rows].T, at)                                # (3, K, n)
+        pc = b.gather(tab["ec"][rows].T, at)
+        da = np.einsum("dkn,dn->kn", pa, normal) - off
+        step = da - (np.einsum("dkn,dn->kn", pc, normal) - off)
+        same = np.abs(step) <= np.finfo(step.dtype).tiny
+        # An edge the plane runs along keeps the template's point.
+        t = np.where(same, tab["r"][rows].T.astype(step.dtype), da / np.where(same, 1.0, step))
+        missing = (t < 0.0) | (t > 1.0)
+        p = pa + np.clip(t, 0.0, 1.0) * (pc - pa)
+        for a, c in tab["spare"]:
+            k, n = np.nonzero(missing)
+            if not k.size:
+                break
+            qa, qc = b.gather(a[rows[n], k], at[n]), b.gather(c[rows[n], k], at[n])
+            nrm = normal[:, n]
+            da = (qa * nrm).sum(axis=0) - off[n]
+            step = da - ((qc * nrm).sum(axis=0) - off[n])
+            t = da / np.where(step == 0.0, 1.0, step)
+            hit = (t >= 0.0) & (t <= 1.0) & (step != 0.0)
+            k, n = k[hit], n[hit]
+            p[:, k, n] = qa[:, hit] + t[hit] * (qc[:, hit] - qa[:, hit])
+            missing[k, n] = False
+        if missing.any():
+            k = np.arange(missing.shape[0])[:, None]
+            last = np.maximum.accumulate(np.where(~missing, k, -1), axis=0)
+            last = np.where(last < 0, last[-1:], last)
+            take = np.where(last < 0, k, last)
+            p = np.take_along_axis(p, np.broadcast_to(take[None], p.shape), axis=1)
+        return p, np.ascontiguousarray(tab["hint"][rows].T)
+
+    def _value(self, p: np.ndarray, hint: np.ndarray, b: _Body, girth: str, what: str,
+               hull: np.ndarray | None = None, cols: np.ndarray | None = None
+               ) -> np.ndarray:
+        """The girth or breadth (n,) of slice points p (3, K, n) of the bodies `cols` (all
+        when None); hint (K, n) bool, or per-body hulls `hull` (n, K) to try and update."""
+        if what == "breadth":
+            s = np.einsum("dkn,dn->kn", p, b.left if cols is None else b.left[:, cols])
+            return s.max(axis=0) - s.min(axis=0)
+        if girth != "hull":
+            return _loop_girth(p, hint[:, 0], girth)
+        x, y = plane_coordinates(p)
+        if hull is None:
+            return hull_perimeter_xy(x, y, hint)[0]
+        v, on_hull = hull_perimeter_xy(x, y, np.ascontiguousarray(hull.T))
+        hull[...] = on_hull.T
+        return v
+
+    def _girth(self, prog: Girth, b: _Body, girth: str, hulls: dict[int, np.ndarray]
+               ) -> np.ndarray:
+        ring = self.rings[prog.ring]
+        tab = self._strip((prog.ring,))
+        p, hint = self._cut(tab, np.zeros(b.xs.shape[2], dtype=np.int64), b,
+                            *self._plane(prog.plane, ring, b))
+        b.slices[self._index[id(prog)]] = p
+        return self._value(p, hint, b, girth, "girth", hulls.get(prog.ring))
+
+    def _band(self, prog: Band, b: _Body, girth: str, hulls: dict[int, np.ndarray],
+              k: int) -> np.ndarray:
+        tab = self._strip(tuple(int(r) for r in prog.rings))
+        n = b.xs.shape[2]
+        if prog.along is None:
+            target = self._level(prog.at, b)
+            value = b.vertex_height                                            # (U, n)
+            plane = (b.up * target, b.up)
+        else:
+            ja, jb = (b.joints[:, j] for j in prog.along)
+            bone = jb - ja
+            length2 = (bone * bone).sum(axis=0)
+            # The fraction of the bone at each vertex row: (x - a) . bone / |bone|^2.
+            value = (np.einsum("dun,dn->un", b.xs, bone) - (ja * bone).sum(axis=0)) / length2
+            if isinstance(prog.at, Level):
+                level = self._level(prog.at, b)
+                ha, hb = (b.joint_height[j] for j in prog.along)
+                target = (ha - level) / (ha - hb)
+            else:
+                target = np.full(n, float(prog.at))
+            plane = (ja + target * bone, bone / np.sqrt(length2))
+        # Each body is cut on the ring nearest its target, whose strip its plane crosses: the
+        # rings' places (the mean of their template points' values) rise along the band, so
+        # it is found by bisection, reading log2(R) rings a body, not all R.
+        cols = np.arange(n)
+
+        flat = value.reshape(-1)
+
+        def place_of(ring: np.ndarray, bodies: np.ndarray) -> np.ndarray:
+            r = tab["pr"][ring].T
+            return ((1.0 - r) * np.take(flat, tab["pa"][ring].T * n + bodies, mode="clip")
+                    + r * np.take(flat, tab["pc"][ring].T * n + bodies, mode="clip")
+                    ).mean(axis=0)
+
+        def place(ring: np.ndarray) -> np.ndarray:
+            return place_of(ring, cols)
+
+        lo = np.zeros(n, dtype=np.int64)
+        hi = np.full(n, tab["pr"].shape[0] - 1)
+        while (hi - lo > 1).any():
+            mid = (lo + hi) // 2
+            right = place(mid) < target
+            lo, hi = np.where(right, mid, lo), np.where(right, hi, mid)
+        at_lo, at_hi = place(lo), place(hi)
+        near = np.where(np.abs(at_lo - target) <= np.abs(at_hi - target), lo, hi)
+        key = (id(prog.at), tuple(int(x) for x in prog.rings))
+        if key not in b.values:   # the chest's girth and width share their cut
+            b.values[key] = self._cut(tab, near, b, *plane)
+        p, hint = b.values[key]
+        b.slices[k] = p
+        hull = hulls.get(-1 - k)
+        if hull is not None:
+            moved = hulls[BAND_RING - k] != near
+            hull[moved] = tab["hint"][near[moved]]
+            hulls[BAND_RING - k][...] = near
+        value = self._value(p, hint, b, girth, prog.measure, hull)
+        # A target past either end of the band (a body beyond what the band was built for)
+        # is extrapolated from the two end rings, each cut where it lies: its own strip
+        # cannot reach that far, and the measurement must still lead a fit back.
+        last = tab["pr"].shape[0] - 1
+        gap = 0.5 * np.abs(at_hi - at_lo)
+        beyond = ((lo == 0) & (target < at_lo - gap)) | ((hi == last) & (target > at_hi + gap))
+        if beyond.any():
+            sub = np.nonzero(beyond)[0]
+            end = np.where(lo[sub] == 0, 0, last)
+            side = np.where(end == 0, 1, last - 1)
+            ends = []
+            for ring in (end, side):
+                pos = place_of(ring, sub)
+                if prog.along is None:
+                    cut = (b.up[:, sub] * pos, b.up[:, sub])
+                else:
+                    cut = (ja[:, sub] + pos * bone[:, sub], plane[1][:, sub])
+                q, h = self._cut_some(tab, ring, sub, b, *cut)
+                ends.append((pos, self._value(q, h, b, girth, prog.measure, cols=sub)))
+            (p0, v0), (p1, v1) = ends
+            value[sub] = v0 + (target[sub] - p0) * (v1 - v0) / np.where(p1 != p0, p1 - p0, 1.0)
+        return value
+
+    def _curve(self, prog: Curve, b: _Body) -> np.ndarray:
+        ids = self._slot[prog.points]
+        q = self._rows(b.pts, ids)
+        d = np.diff(q, axis=1)
+        seg = np.sqrt((d * d).sum(axis=0))                               # (K - 1, n)
+        h = self._rows(b.height, ids)
+        h0, h1 = h[:-1], h[1:]
+        lo = -np.inf if prog.bottom is None else self._level(prog.bottom, b)
+        hi = np.inf if prog.top is None else self._level(prog.top, b)
+        # The share of each straight stretch between the two heights.
+        dh = h1 - h0
+        flat = np.abs(dh) <= np.finfo(h.dtype).tiny
+        safe = np.where(flat, 1.0, dh)
+        a, c = (lo - h0) / safe, (hi - h0) / safe
+        share = np.clip(np.maximum(a, c), 0.0, 1.0) - np.clip(np.minimum(a, c), 0.0, 1.0)
+        share = np.where(flat, ((h0 >= lo) & (h0 <= hi)).astype(h.dtype), share)
+        seg = seg * share
+        if prog.part != "whole":
+            low = np.argmin(h, axis=0)                                   # (n,) lowest point
+            before = np.arange(seg.shape[0])[:, None] < low
+            seg = np.where(before == (prog.part == "to_lowest"), seg, 0.0)
+        return _sum(seg)
+
+    def _run(self, prog: Program, b: _Body, girth: str, hulls: dict[int, np.ndarray]
              ) -> np.ndarray:
         if isinstance(prog, Girth):
-            if hull is None or girth != "hull":
-                return _loop_girth(self._rows(pts, prog.points), prog.hint, girth)
-            x, y = plane_coordinates(self._rows(pts, prog.points))
-            per, on_hull = hull_perimeter_xy(x, y, np.ascontiguousarray(hull.T))
-            hull[...] = on_hull.T
-            return per
+            return self._girth(prog, b, girth, hulls)
+        if isinstance(prog, Band):
+            return self._band(prog, b, girth, hulls, self._index[id(prog)])
         if isinstance(prog, Curve):
-            d = np.diff(self._rows(pts, prog.points), axis=1)
-            seg = np.sqrt((d * d).sum(axis=0))                         # (K - 1, n)
-            if prog.part == "whole":
-                return _sum(seg)
-            low = np.argmin(self._rows(height, prog.points), axis=0)  # (n,) crotch point
-            before = np.arange(seg.shape[0])[:, None] < low
-            return _sum(np.where(before == (prog.part == "to_lowest"), seg, 0.0))
+            return self._curve(prog, b)
         if isinstance(prog, Height):
-            return (self._level(prog.top, anc, height, up)
-                    - self._level(prog.bottom, anc, height, up))
+            return self._level(prog.top, b) - self._level(prog.bottom, b)
         if isinstance(prog, Distance):
-            d = anc[:, prog.a] - anc[:, prog.b]
+            d = b.joints[:, prog.a] - b.joints[:, prog.b]
             return np.sqrt((d * d).sum(axis=0))
         if isinstance(prog, Sum):
-            return sum(k * self._run(p, pts, anc, height, up, left, girth, None)
+            return sum(k * self._run(p, b, girth, hulls)
                        for k, p in zip(prog.weights, prog.parts, strict=True))
-        if isinstance(prog, Breadth):
-            s = np.einsum("dkn,dn->kn", self._rows(pts, prog.points), left)
-            return s.max(axis=0) - s.min(axis=0)
         raise TypeError(f"unknown measuring program {type(prog).__name__}")

@@ -8,6 +8,7 @@ import pytest
 from crowd import gltf_io
 from crowd.animation import rest_pose
 from crowd.body import (
+    CROTCH_CLIMB,
     DIRECT_BELOW,
     LENGTH_CHAINS,
     PARAM_ID,
@@ -17,6 +18,7 @@ from crowd.body import (
     coefficients,
     deform,
     displacement,
+    joint_basis,
 )
 from crowd.landmarks import KEYS
 from crowd.mesh import weld_map
@@ -78,7 +80,8 @@ def test_multipliers_of_one_give_back_the_template(female):
     assert np.abs(b.inverse_bind[0] - tpl.inverse_bind).max() < 1e-6
     assert np.abs(b.node_translations[0] - tpl.node_translations).max() < 1e-7
     assert b.leg_ratio[0] == pytest.approx(1.0)
-    assert np.abs(model.measurer.measure(b.positions[0]) - model.measurer.values).max() < 1e-6
+    got = model.measurer.measure(b.positions[0], b.joints[0])
+    assert np.abs(got - model.measurer.values).max() < 1e-6
 
 
 def test_basis_route_equals_the_formula(female):
@@ -94,6 +97,28 @@ def test_basis_route_equals_the_formula(female):
     few = deform(model, p[:2])                       # the direct route
     assert np.abs(few.positions - b.positions[:2]).max() < POS_TOL
     assert np.abs(few.normals - b.normals[:2]).max() < 1e-9
+
+
+def test_the_adapted_skeleton_is_linear_in_the_coefficients(female):
+    """joint_basis gives every skin joint of the adapted skeleton in closed form, as the fit
+    measures joint-to-joint lengths: rig joints + coefficients @ basis are the bodies' joints
+    (joint_displacements, the crotch depth's climb of the legs included)."""
+    tpl, model = female
+    p = np.random.default_rng(4).uniform(0.8, 1.25, (6, len(PARAMS)))
+    b = deform(model, p, normals=False)
+    got = model.rig.positions + np.einsum("nc,cjd->njd", coefficients(model, p),
+                                          joint_basis(model))
+    assert np.abs(got - b.joints).max() < 1e-12
+    assert np.abs(b.inverse_bind[:, :, :3, 3] - tpl.inverse_bind[None, :, :3, 3]).max() > 0.01
+    # The crotch depth lifts the legs' roots: the hip joints rise above the crotch.
+    deep = deform(model, params_with(crotch_depth=1.5), normals=False)
+    hip = model.rig.roles["thigh_r"]
+    up = model.trunk.up
+    crotch = KEYS.index("inside_leg")
+    before = (model.rig.positions[hip] @ up - model.floor) * 1000 - model.measurer.values[crotch]
+    after = ((deep.joints[0, hip] @ up - model.floor) * 1000
+             - model.measurer.measure(deep.positions[0], deep.joints[0])[crotch])
+    assert after - before == pytest.approx(CROTCH_CLIMB * 0.5 * model.crotch_depth * 1000, rel=0.15)
 
 
 def test_bad_parameters_are_named(female):
@@ -140,12 +165,14 @@ def test_a_girth_multiplier_holds_on_its_slice(female, param, key, value):
     """The profiles have zero slope at their knots, so a landmark's own multiplier scales a
     slice whose skin all follows the profile's bones exactly (a tape girth scales with a
     uniform radial scaling). Not so the thigh's: its inner side near the crotch follows the
-    pelvis, and the fit makes up for that."""
+    pelvis, and the fit makes up for that; nor wholly the hip's, taken 23% of the way from the
+    crotch to the waist, where the tops of the thighs (1 mm of the 1.1 x hip's 1,137)."""
     _, model = female
     b = deform(model, params_with(**{param: value}), normals=False)
     j = KEYS.index(key)
-    got = model.measurer.measure(b.positions[0])[j]
-    assert got == pytest.approx(value * model.measurer.values[j], abs=0.5)
+    got = model.measurer.measure(b.positions[0], b.joints[0])[j]
+    assert got == pytest.approx(value * model.measurer.values[j],
+                                abs=1.0 if key == "hip_girth" else 0.5)
 
 
 def test_the_adapted_skeleton_skins_the_body_it_was_made_for(female):

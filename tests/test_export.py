@@ -52,7 +52,7 @@ def written(tmp_path_factory):
     return tpl, out, report, rc
 
 
-def test_crowd_fit_writes_the_avatar_and_its_report(written, female):
+def test_crowd_fit_writes_the_avatar_and_its_report(written, female, capsys):
     tpl_path, out, report, rc = written
     assert rc == 0
     doc = json.loads(report.read_text())
@@ -65,12 +65,14 @@ def test_crowd_fit_writes_the_avatar_and_its_report(written, female):
                                                                       abs=2e-3)
     assert doc["converged"] and doc["max_error_mm"] <= 1.0
     assert set(doc["params"]) == set(PARAMS)
-    # achieved is what the written file measures
+    # achieved is what `crowd measure` finds on the written file, knowing nothing of the fit
     tpl, model = female
     body = gltf_io.load(out)
-    got = model.measurer.measure(body.positions.astype(np.float64))
+    assert main(["measure", str(out), "--json"]) == 0
+    fresh = json.loads(capsys.readouterr().out)["measurements"]
     for k in KEYS:
-        assert meas[k]["achieved"] == pytest.approx(got[KEYS.index(k)], abs=2e-3)
+        assert meas[k]["achieved"] == pytest.approx(fresh[k], abs=0.006)
+    assert doc["measured"].startswith("afresh on")
     held = [k for k in KEYS if k not in TARGETS]
     assert max(abs(meas[k]["error"]) for k in held) <= 1.0
     # a rigged, animated copy of the template: same skin, new skeleton
@@ -203,3 +205,39 @@ def test_root_motion_scaling_keeps_the_stance_foot_planted(female):
     assert with_it.slide_mm.max() < 0.2 * without.slide_mm.max()
     assert without.slide_mm.max() > 20.0
     assert stance_slide(model, model.template).slide_mm.max() == 0.0
+
+
+MAKEHUMAN_FEMALE = SHARED / "models" / "makehuman" / "makehuman_female.glb"
+
+
+@pytest.mark.parametrize("template_path,girths,lengths", [
+    (ROOT / "scenes" / "mannequin_male.glb", 0.92, 0.96),
+    (ROOT / "scenes" / "mannequin_female.glb", 1.08, 1.04),
+    (MAKEHUMAN_FEMALE, 1.08, 1.04),
+], ids=["male-thinner", "female-larger", "makehuman-female-larger"])
+def test_a_written_avatar_measures_what_its_report_says(template_path, girths, lengths,
+                                                         tmp_path, capsys):
+    """The promise, checked as an outsider would: every girth scaled and the heights and arm
+    lengths too (the rest held), written by `crowd fit`, then measured by `crowd measure` on
+    the file, which knows nothing of the fit: every key within 1 mm of the report (the
+    makehuman body needs ../shared). These were 4-41 mm apart when the fit measured with the
+    template's frozen slices."""
+    if not template_path.exists():
+        pytest.skip(f"{template_path} not present (../shared/models/makehuman)")
+    assert main(["measure", str(template_path), "--json"]) == 0
+    base = json.loads(capsys.readouterr().out)["measurements"]
+    targets = {k: v * girths for k, v in base.items() if k.endswith("_girth")}
+    targets |= {k: base[k] * lengths for k in ("inside_leg", "body_height", "forearm_length",
+                                               "upper_arm_length")}
+    spec, out, report = tmp_path / "t.json", tmp_path / "a.glb", tmp_path / "r.json"
+    spec.write_text(json.dumps(targets))
+    assert main(["fit", str(template_path), "--targets", str(spec), "--out", str(out),
+                 "--report", str(report)]) == 0
+    capsys.readouterr()
+    doc = json.loads(report.read_text())
+    assert main(["measure", str(out), "--json"]) == 0
+    fresh = json.loads(capsys.readouterr().out)["measurements"]
+    for k in KEYS:
+        assert abs(fresh[k] - doc["measurements"][k]["achieved"]) <= 0.01, k
+        if k in targets:
+            assert abs(fresh[k] - targets[k]) <= 1.0, k

@@ -67,7 +67,8 @@ def test_ansur_subjects_measure_their_targets_on_the_deformed_mesh(models, sex):
     f = fit(model, targets, best_effort=True)
     assert f.converged.mean() >= REACH[sex]
     ok = np.nonzero(f.converged)[0]
-    measured = model.measurer.measure(deform(model, f.params[ok], normals=False).positions)
+    bodies = deform(model, f.params[ok], normals=False)
+    measured = model.measurer.measure(bodies.positions, bodies.joints)
     requested = [KEYS.index(k) for k in targets]
     err = np.abs(measured[:, requested] - f.target[ok][:, requested])
     assert err.max() <= ACCURACY_MM
@@ -112,7 +113,8 @@ def test_an_ansur_subject_by_id():
 def test_a_subset_changes_only_what_it_asks_for(models):
     model = models["female"]
     f = fit(model, {"waist_girth": 780.0, "hip_girth": 990.0, "inside_leg": 790.0})
-    got = model.measurer.measure(deform(model, f.params, normals=False).positions)[0]
+    b = deform(model, f.params, normals=False)
+    got = model.measurer.measure(b.positions, b.joints)[0]
     want = model.measurer.values.copy()
     want[[KEYS.index("waist_girth"), KEYS.index("hip_girth"), KEYS.index("inside_leg")]] = (
         780.0, 990.0, 790.0)
@@ -121,11 +123,16 @@ def test_a_subset_changes_only_what_it_asks_for(models):
 
 
 def test_every_key_has_a_multiplier_that_moves_it(models):
-    """The template Jacobian (log measurement over log multiplier) has a clear diagonal and full
-    rank: no key is left without a parameter, none is a copy of another."""
+    """The template Jacobian (log measurement over log multiplier) has a diagonal and full
+    rank: no key is left without a parameter, none is a copy of another. The smallest entry is
+    the waist height's: the crotch depth moves it through the skeleton's waist, 27% of the way
+    from the hip joints to the neck, and so by 0.27 of the hip joints' climb over the crotch
+    (while the rise from the crotch to the waist grows by 0.73 of it)."""
     for model in models.values():
         j = template_jacobian(model)
-        assert np.abs(np.diag(j)).min() > 0.05
+        diag = dict(zip(KEYS, np.abs(np.diag(j)), strict=True))
+        assert diag.pop("waist_height") > 0.02
+        assert min(diag.values()) > 0.05
         assert np.linalg.matrix_rank(j) == len(KEYS)
         assert np.linalg.cond(j) < 1e3
 

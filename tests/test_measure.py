@@ -32,6 +32,7 @@ from crowd.landmarks import (
     section,
 )
 from crowd.measure import (
+    Band,
     Girth,
     MeasureError,
     convex_hull_perimeter,
@@ -71,6 +72,11 @@ def _analysed(path: Path) -> tuple[Template, landmarks.Measurer]:
         t = _load(path)
         _CACHE[path] = (t, analyse(t))
     return _CACHE[path]
+
+
+def _joints(t: Template) -> np.ndarray:
+    """(J, 3) the template's bind-pose joints, which a Measurer measures a body with."""
+    return find_rig(t).positions
 
 
 def _rotation(axis, deg: float) -> np.ndarray:
@@ -188,20 +194,38 @@ def test_hull_hint_shortcut_refuses_a_pentagram():
 
 
 def _jittered_proxies(t, m, n: int, seed: int) -> np.ndarray:
-    """(n, U, 3) float64 proxy vertices of the template scaled per axis (0.85-1.15) and
-    jittered by 2 mm, so that hulls differ from body to body."""
+    """(n, U + A, 3) float64 proxy rows (vertices, then joints) of the template scaled per
+    axis (0.85-1.15), its vertices jittered by 2 mm, so that hulls differ from body to body."""
     rng = np.random.default_rng(seed)
-    p = t.positions[m.vertices].astype(np.float64)
-    return p[None] * rng.uniform(0.85, 1.15, (n, 1, 3)) + rng.normal(0, 0.002, (n, *p.shape))
+    p = m.proxy_rows(t.positions.astype(np.float64), _joints(t))[0]
+    out = p[None] * rng.uniform(0.85, 1.15, (n, 1, 3))
+    out[:, :m.vertices.size] += rng.normal(0, 0.002, (n, m.vertices.size, 3))
+    return out
+
+
+def _girth_slices(m, body: np.ndarray) -> dict[str, np.ndarray]:
+    """The slice points (K, 3) each girth of one body's proxy rows (U + A, 3) is taped on."""
+    u = m.vertices.size
+    positions = np.zeros((m.num_vertices, 3))
+    positions[m.vertices] = body[:u]
+    joints = np.zeros((m.num_joints, 3))
+    joints[m.joints] = body[u:]
+    return {k: v for k, v in m.slices(positions, joints).items() if k.endswith("girth")}
 
 
 def _assert_hints_hold_hulls(m, bodies: np.ndarray, hulls: dict[int, np.ndarray]) -> None:
-    """Each body's hint holds its girths' hull vertices (the perimeter scipy gives them)."""
-    pts = m._points(np.ascontiguousarray(np.transpose(bodies, (2, 1, 0))))
-    for k, h in hulls.items():
-        x, y = plane_coordinates(pts[:, m.programs[k].points])
-        for q, flags in zip(np.stack([x.T, y.T], -1), h, strict=True):
-            assert _scipy_perimeter(q[flags]) == pytest.approx(_scipy_perimeter(q), rel=1e-12)
+    """Each body's hint holds its ring girths' hull vertices (the perimeter scipy gives)."""
+    rings = {p.ring: m.keys[k] for k, p in enumerate(m.programs) if isinstance(p, Girth)}
+    for body, n in zip(bodies, range(len(bodies)), strict=True):
+        slices = _girth_slices(m, body)
+        for r, h in hulls.items():
+            if r not in rings:
+                continue
+            q = slices[rings[r]]
+            x, y = plane_coordinates(q.T[:, :, None])
+            flat = np.stack([x[:, 0], y[:, 0]], -1)
+            assert _scipy_perimeter(flat[h[n]]) == pytest.approx(_scipy_perimeter(flat),
+                                                                 rel=1e-12)
 
 
 def test_per_body_hulls_change_nothing_but_time(makehuman_female):
@@ -212,13 +236,13 @@ def test_per_body_hulls_change_nothing_but_time(makehuman_female):
     bodies = _jittered_proxies(t, m, 5, seed=2)
     plain = m.measure_proxies(bodies)
     hulls = m.hull_hints(5)
-    assert all(h.shape == (5, m.programs[k].points.size) for k, h in hulls.items())
+    assert all(h.shape[0] == 5 for h in hulls.values())
     np.testing.assert_allclose(m.measure_proxies(bodies, hulls=hulls), plain, rtol=1e-14)
     moved = bodies * [1.01, 1.0, 0.98]
     np.testing.assert_allclose(m.measure_proxies(moved, hulls=hulls), m.measure_proxies(moved),
                                rtol=1e-14)
     _assert_hints_hold_hulls(m, moved, hulls)
-    with pytest.raises(MeasureError, match="hull hints"):
+    with pytest.raises(MeasureError, match="hull hint"):
         m.measure_proxies(bodies, hulls={0: np.ones((4, 3), bool)})
 
 
@@ -323,19 +347,25 @@ def makehuman_female():
 
 def test_measure_shapes_and_errors(makehuman_female):
     t, m = makehuman_female
+    j = _joints(t)
     assert m.keys == KEYS and m.values.shape == (21,)
-    one = m.measure(t.positions)
+    one = m.measure(t.positions, j.astype(np.float32))
     assert one.shape == (21,) and one.dtype == np.float64
-    many = m.measure(np.stack([t.positions] * 3))
+    many = m.measure(np.stack([t.positions] * 3), j.astype(np.float32))
     assert many.shape == (3, 21)
     np.testing.assert_allclose(many, np.tile(m.values, (3, 1)), rtol=1e-5)  # float32 input
-    np.testing.assert_allclose(m.measure(t.positions.astype(np.float64)), m.values, rtol=1e-12)
-    np.testing.assert_allclose(m.measure_proxies(t.positions[m.vertices][None])[0], one)
+    np.testing.assert_allclose(m.measure(t.positions.astype(np.float64), j), m.values,
+                               rtol=1e-12)
+    rows = m.proxy_rows(t.positions, j.astype(np.float32))
+    assert rows.shape == (1, m.rows, 3)
+    np.testing.assert_allclose(m.measure_proxies(rows)[0], one)
     assert set(m.as_dict(one)) == set(KEYS)
     with pytest.raises(MeasureError, match="makehuman_female.*expected"):
-        m.measure(t.positions[:-1])
+        m.measure(t.positions[:-1], j)
+    with pytest.raises(MeasureError, match="joints are .* bind-pose joints"):
+        m.measure(t.positions, j[:-1])
     with pytest.raises(MeasureError, match="girth must be"):
-        m.measure(t.positions, girth="tape")
+        m.measure(t.positions, j, girth="tape")
 
 
 def test_measurer_refuses_indices_out_of_range():
@@ -346,13 +376,18 @@ def test_measurer_refuses_indices_out_of_range():
     bad[3, 1] = m.vertices.shape[0]
     with pytest.raises(MeasureError, match=r"mannequin_female.glb: edge_ij must index \[0, "):
         dataclasses.replace(m, edge_ij=bad)
-    with pytest.raises(MeasureError, match="cut_ab must index"):
-        dataclasses.replace(m, cut_ab=m.cut_ab - m.cut_ab.min() - 1)
     girth = next(k for k, prog in enumerate(m.programs) if isinstance(prog, Girth))
     programs = list(m.programs)
-    programs[girth] = Girth(m.programs[girth].points + 10 ** 6, m.programs[girth].hint)
-    with pytest.raises(MeasureError, match="program points must index"):
+    programs[girth] = dataclasses.replace(m.programs[girth], ring=len(m.rings))
+    with pytest.raises(MeasureError, match="program rings must index"):
         dataclasses.replace(m, programs=tuple(programs))
+    ring = m.rings[m.programs[girth].ring]
+    rings = list(m.rings)
+    rings[m.programs[girth].ring] = dataclasses.replace(ring, points=ring.points + 10 ** 7)
+    with pytest.raises(MeasureError, match="program points must index"):
+        dataclasses.replace(m, rings=tuple(rings))
+    with pytest.raises(MeasureError, match="joints must index"):
+        dataclasses.replace(m, joints=m.joints + m.num_joints)
 
 
 def test_threaded_chunks_measure_as_one(monkeypatch):
@@ -360,7 +395,7 @@ def test_threaded_chunks_measure_as_one(monkeypatch):
     back, give what one thread measuring them all in one chunk gives, hulls included."""
     t, m = _analysed(SCENES / "mannequin_female.glb")
     rng = np.random.default_rng(3)
-    p = t.positions[m.vertices][None] * rng.uniform(0.8, 1.2, (300, 1, 3))
+    p = m.proxy_rows(t.positions, _joints(t))[0][None] * rng.uniform(0.8, 1.2, (300, 1, 3))
     p = (p + rng.normal(0.0, 0.002, p.shape)).astype(np.float32)   # hulls change: 2 mm noise
     hulls = m.hull_hints(300)
     monkeypatch.setattr(measure, "_cores", lambda: 2)            # two chunks of 150 bodies
@@ -371,7 +406,8 @@ def test_threaded_chunks_measure_as_one(monkeypatch):
     np.testing.assert_array_equal(threaded, m.measure_proxies(p, hulls=alone))
     for k in hulls:
         np.testing.assert_array_equal(hulls[k], alone[k])
-    assert any((h != m.programs[k].hint).any() for k, h in hulls.items())  # hints were updated
+    start = m.hull_hints(300)
+    assert any((h != start[k]).any() for k, h in hulls.items())  # hints were updated
 
 
 def test_mixed_shapes_measure_as_their_positions(makehuman_female, monkeypatch):
@@ -379,18 +415,18 @@ def test_mixed_shapes_measure_as_their_positions(makehuman_female, monkeypatch):
     measure_proxies measures on the positions those make, hull hints included."""
     t, m = makehuman_female
     rng = np.random.default_rng(4)
-    base = t.positions[m.vertices].astype(np.float64)
+    base = m.proxy_rows(t.positions.astype(np.float64), _joints(t))[0]
     shapes = np.concatenate([rng.normal(0.0, 0.01, (3, *base.shape)), base[None]])  # (C, U, 3)
     weights = np.concatenate([rng.normal(0.0, 1.0, (300, 3)), np.ones((300, 1))], axis=1)
     positions = np.einsum("nc,cud->nud", weights, shapes)
     point_major = np.ascontiguousarray(shapes.transpose(2, 1, 0))
     monkeypatch.setattr(measure, "MIN_CHUNK_BODIES", 64)
-    monkeypatch.setattr(measure, "CHUNK_POINTS", 100 * (m.vertices.size + m.edge_r.size))
+    monkeypatch.setattr(measure, "CHUNK_POINTS", 100 * m.rows)
     hulls, mixed_hulls = m.hull_hints(300), m.hull_hints(300)
     np.testing.assert_allclose(m.measure_combinations(weights, point_major, hulls=mixed_hulls),
                                m.measure_proxies(positions, hulls=hulls), rtol=1e-12)
-    for k in hulls:
-        np.testing.assert_array_equal(mixed_hulls[k], hulls[k])
+    # Both hold each body's hulls (a point on a hull edge may be flagged or not).
+    _assert_hints_hold_hulls(m, positions[:12], {k: h[:12] for k, h in mixed_hulls.items()})
     single = m.measure_combinations(weights[:5], point_major.astype(np.float32))
     # float32 carries ~0.2 um at a body's size, which a length between two heights keeps
     np.testing.assert_allclose(single, m.measure_proxies(positions[:5]), rtol=2e-6, atol=1e-3)
@@ -412,12 +448,13 @@ def test_shared_and_lone_hull_hints_measure_alike(makehuman_female):
     m.measure_proxies(bodies * 1.001, hulls=own)                 # each body's earlier hulls
     other = m.hull_hints(1)
     m.measure_proxies(bodies[-1:] * [1.1, 0.9, 1.0], hulls=other)  # a differently shaped body
-    hulls = {k: np.concatenate([np.repeat(m.programs[k].hint[None], 30, axis=0),
+    start = m.hull_hints(1)
+    hulls = {k: np.concatenate([np.repeat(start[k], 30, axis=0),
                                 np.repeat(other[k], 20, axis=0), own[k][50:]])
              for k in own}
     np.testing.assert_allclose(m.measure_proxies(bodies, hulls=hulls), plain, rtol=1e-14)
     _assert_hints_hold_hulls(m, bodies, hulls)
-    assert any((other[k] != m.programs[k].hint).any() for k in other)
+    assert any((other[k] != start[k]).any() for k in other)
 
 
 def test_float32_girths_of_noisy_bodies_match_float64():
@@ -425,16 +462,24 @@ def test_float32_girths_of_noisy_bodies_match_float64():
     measured in float32, with the template's hulls and then with each body's own, agree with
     float64 within 5 um: a hint passes only where each corner or point it lets through moves
     the perimeter by at most half the tolerance (1.4 um here). A bound on cross products let
-    hull vertices just outside short chords through (0.15 mm of girth lost)."""
+    hull vertices just outside short chords through (0.15 mm of girth lost). The girths whose
+    slice a rule places are cut from the band ring nearest the rule's plane, which rounding
+    can make the next one: they are compared on bodies scaled without jitter, where the two
+    rings cut the same slice."""
     t, m = _analysed(SCENES / "mannequin_female.glb")
     rng = np.random.default_rng(11)
-    p = t.positions[m.vertices][None] * rng.uniform(0.85, 1.15, (400, 1, 3))
-    p = (p + rng.normal(0.0, 0.002, p.shape)).astype(np.float32)
-    exact = m.measure_proxies(p.astype(np.float64))
-    np.testing.assert_allclose(m.measure_proxies(p), exact, rtol=0, atol=5e-3)
-    hulls = m.hull_hints(400)
-    m.measure_proxies(p * np.float32(1.001), hulls=hulls)
-    np.testing.assert_allclose(m.measure_proxies(p, hulls=hulls), exact, rtol=0, atol=5e-3)
+    scaled = m.proxy_rows(t.positions, _joints(t))[0][None] * rng.uniform(0.85, 1.15,
+                                                                         (400, 1, 3))
+    rings = [k for k, p in enumerate(m.programs) if isinstance(p, Girth)]
+    bands = [k for k, p in enumerate(m.programs) if isinstance(p, Band)]
+    for p, keys in (((scaled + rng.normal(0.0, 0.002, scaled.shape)).astype(np.float32),
+                     rings), (scaled.astype(np.float32), bands)):
+        exact = m.measure_proxies(p.astype(np.float64))[:, keys]
+        np.testing.assert_allclose(m.measure_proxies(p)[:, keys], exact, rtol=0, atol=5e-3)
+        hulls = m.hull_hints(400)
+        m.measure_proxies(p * np.float32(1.001), hulls=hulls)
+        np.testing.assert_allclose(m.measure_proxies(p, hulls=hulls)[:, keys], exact, rtol=0,
+                                   atol=5e-3)
 
 
 def test_only_proxy_vertices_matter(makehuman_female):
@@ -442,13 +487,16 @@ def test_only_proxy_vertices_matter(makehuman_female):
     p = t.positions.astype(np.float64).copy()
     others = np.setdiff1d(np.arange(t.num_vertices), m.vertices)
     p[others] += np.random.default_rng(0).normal(0, 0.05, (others.size, 3))
-    np.testing.assert_array_equal(m.measure(p), m.values)
+    j = _joints(t).copy()
+    unread = np.setdiff1d(np.arange(t.num_joints), m.joints)
+    j[unread] += 0.05
+    np.testing.assert_array_equal(m.measure(p, j), m.values)
 
 
 def test_polygon_perimeter_is_never_below_the_tape(makehuman_female):
     t, m = makehuman_female
-    tape = m.measure(t.positions.astype(np.float64))
-    poly = m.measure(t.positions.astype(np.float64), girth="polygon")
+    tape = m.measure(t.positions.astype(np.float64), _joints(t))
+    poly = m.measure(t.positions.astype(np.float64), _joints(t), girth="polygon")
     girth = np.array([lm.kind == "G" for lm in LANDMARKS])
     assert (poly[girth] >= tape[girth] - 1e-9).all()
     np.testing.assert_array_equal(poly[~girth], tape[~girth])
@@ -458,10 +506,12 @@ def test_similar_bodies_measure_alike(makehuman_female):
     """Scaled by 1.1: 1.1 x; turned about +Y by an odd angle and moved: the same. Both with
     the template's proxies, and by analysing the transformed template afresh."""
     t, m = makehuman_female
-    p = t.positions.astype(np.float64)
+    p, j = t.positions.astype(np.float64), _joints(t)
     rot = _rotation([0, 1, 0], 71.3)
-    np.testing.assert_allclose(m.measure(1.1 * p), 1.1 * m.values, rtol=1e-9)
-    np.testing.assert_allclose(m.measure(p @ rot.T + [3.0, 0.2, -7.0]), m.values, rtol=1e-9)
+    np.testing.assert_allclose(m.measure(1.1 * p, 1.1 * j), 1.1 * m.values, rtol=1e-9)
+    shift = [3.0, 0.2, -7.0]
+    np.testing.assert_allclose(m.measure(p @ rot.T + shift, j @ rot.T + shift), m.values,
+                               rtol=1e-9)
     scaled = analyse(_transformed(t, scale=1.1))
     np.testing.assert_allclose(scaled.values, 1.1 * m.values, rtol=0.002)
     turned = analyse(_transformed(t, rot=rot, shift=(3.0, 0.2, -7.0)))
@@ -469,13 +519,13 @@ def test_similar_bodies_measure_alike(makehuman_female):
 
 
 def test_deformed_bodies_measure_by_interpolation(makehuman_female):
-    """Per-body anisotropic scaling: heights follow the vertical factor and a horizontal girth
-    the horizontal one (to 1e-3: the body's up, head over feet, leans 0.45 degrees forward, and
-    a stretch changes that lean a little)."""
+    """Per-body anisotropic scaling, skeleton and skin alike: heights follow the vertical
+    factor and a horizontal girth the horizontal one (to 1e-3: the body's up, head over feet,
+    leans 0.45 degrees forward, and a stretch changes that lean a little)."""
     t, m = makehuman_female
-    p = t.positions.astype(np.float64)
+    p, j = t.positions.astype(np.float64), _joints(t)
     k = np.array([[1.0, 1.0, 1.0], [1.2, 1.0, 1.2], [1.0, 1.3, 1.0]])
-    out = m.measure(p[None] * k[:, None])
+    out = m.measure(p[None] * k[:, None], j[None] * k[:, None])
     d = dict(zip(KEYS, (out / m.values).T, strict=True))
     for key in ("body_height", "inside_leg", "waist_height"):
         np.testing.assert_allclose(d[key], [1.0, 1.0, 1.3], rtol=1e-3)
@@ -489,12 +539,13 @@ def test_girths_of_noisy_bodies_match_scipy(makehuman_female):
     t, m = makehuman_female
     rng = np.random.default_rng(5)
     bodies = t.positions[None].astype(np.float64) + rng.normal(0, 0.002, (6, t.num_vertices, 3))
-    got = m.measure(bodies)
-    for k, (lm, prog) in enumerate(zip(m.landmarks, m.programs, strict=True)):
+    got = m.measure(bodies, _joints(t))
+    slices = [m.slices(p, _joints(t)) for p in bodies]
+    for k, lm in enumerate(m.landmarks):
         if lm.kind != "G":
             continue
-        for b, p in enumerate(bodies):
-            pts = _girth_points(m, prog, p)
+        for b in range(len(bodies)):
+            pts = slices[b][lm.key]
             c = pts.mean(axis=0)
             n = np.cross(pts - c, np.roll(pts, -1, axis=0) - c).sum(axis=0)
             n /= np.linalg.norm(n)
@@ -547,23 +598,16 @@ def _trimesh_girth(t: Template, origin: np.ndarray, normal: np.ndarray) -> float
 
 def test_mannequin_girths_match_trimesh():
     t, m = _analysed(SCENES / "mannequin_female.glb")
-    p = t.positions.astype(np.float64)
-    for k, (lm, prog) in enumerate(zip(m.landmarks, m.programs, strict=True)):
+    slices = m.slices(t.positions.astype(np.float64), _joints(t))
+    for k, lm in enumerate(m.landmarks):
         if lm.kind != "G":
             continue
-        pts = _girth_points(m, prog, p)
+        pts = slices[lm.key]
         c = pts.mean(axis=0)
         n = np.cross(pts - c, np.roll(pts, -1, axis=0) - c).sum(axis=0)
         n /= np.linalg.norm(n)
         theirs = 1000.0 * _trimesh_girth(t, c, n)
         assert abs(m.values[k] - theirs) < 1.0, (lm.key, m.values[k], theirs)
-
-
-def _girth_points(m, prog, p: np.ndarray) -> np.ndarray:
-    """The template's slice points of a Girth program, from the Measurer's own tables."""
-    ij = m.vertices[m.edge_ij[prog.points]]
-    r = m.edge_r[prog.points][:, None]
-    return (1 - r) * p[ij[:, 0]] + r * p[ij[:, 1]]
 
 
 # --- bodies ---------------------------------------------------------------------------------------
@@ -585,7 +629,7 @@ def test_a_and_t_pose_bindings_measure_alike(sex):
     rel = t.values / a.values - 1
     bad = [(k, f"{100 * r:+.2f}%") for k, r in zip(KEYS, rel, strict=True) if abs(r) >= 0.01]
     assert not bad, bad
-    same = a.measure(tt.positions.astype(np.float64)) / a.values - 1
+    same = a.measure(tt.positions.astype(np.float64), _joints(tt)) / a.values - 1
     moved = [(k, f"{100 * r:+.2f}%") for k, r in zip(KEYS, same, strict=True)
              if abs(r) >= 0.01 and k not in ("upper_arm_length", "back_width")]
     assert not moved, f"mannequin_{sex}_tpose's surface is not the A-pose body's: {moved}"
