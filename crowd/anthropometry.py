@@ -402,12 +402,205 @@ def sample_population(count: int, sex: str = "female", source: str = "ansur2", s
     return Population(list(keys), values, np.where(female, "female", "male"), source)
 
 
+# Normal scores of values at or past the survey's extremes are taken this far inside them
+# (the survey's own most extreme subjects lie about 1 / (2 n) in).
+SCORE_CLIP = 5e-4
+CENTRAL = 0.95     # the conditional's interval reported for each predicted key
+
+
+@dataclass
+class Prediction:
+    """The survey's typical person given some of their measurements (`predict`), in the
+    survey's terms.
+
+    values : {key: (N,) mm} every key the survey has: the given ones as given, the others the
+        copula's conditional median given them.
+    given : the keys given; low, high : {key: (N,) mm} the conditional's central CENTRAL of
+        each predicted key.
+    """
+
+    values: dict[str, np.ndarray]
+    given: tuple[str, ...]
+    low: dict[str, np.ndarray]
+    high: dict[str, np.ndarray]
+
+
+def _scores(model: CopulaModel, key: str, values: np.ndarray) -> np.ndarray:
+    """Normal scores (N,) of values of `key` through its quantiles."""
+    k = model.keys.index(key)
+    probs = np.linspace(0.0, 1.0, model.quantiles.shape[1])
+    u = np.interp(np.asarray(values, dtype=np.float64), model.quantiles[k], probs)
+    return _inv_cdf(np.clip(u, SCORE_CLIP, 1.0 - SCORE_CLIP))
+
+
+def _values(model: CopulaModel, key: str, z: np.ndarray) -> np.ndarray:
+    k = model.keys.index(key)
+    probs = np.linspace(0.0, 1.0, model.quantiles.shape[1])
+    return np.interp(_cdf(z), probs, model.quantiles[k])
+
+
+def predict(model: CopulaModel, given: dict[str, np.ndarray]) -> Prediction:
+    """Every measurement the survey has for people with the `given` ones {key: mm or (N,) mm}
+    (survey terms; keys the survey does not have are ignored): the Gaussian copula's
+    conditional. In normal scores z the keys are jointly normal with correlation C, so the
+    others given z_g are normal with mean C_og C_gg^-1 z_g and covariance
+    C_oo - C_og C_gg^-1 C_go; each is predicted at its median, mapped back through its
+    quantiles, with its central CENTRAL as the interval. With nothing given, the survey's
+    medians."""
+    keys = [k for k in model.keys if k in given]
+    n = max([np.size(given[k]) for k in keys] or [1])
+    z_g = np.stack([np.broadcast_to(_scores(model, k, np.atleast_1d(given[k])), (n,))
+                    for k in keys], axis=1) if keys else np.zeros((n, 0))
+    g = [model.keys.index(k) for k in keys]
+    o = [i for i in range(len(model.keys)) if i not in g]
+    c = model.correlation
+    gain = np.linalg.solve(c[np.ix_(g, g)], c[np.ix_(g, o)]).T if g else np.zeros((len(o), 0))
+    mean = z_g @ gain.T                                                   # (N, O)
+    sd = np.sqrt(np.maximum(np.diag(c[np.ix_(o, o)] - gain @ c[np.ix_(g, o)]), 0.0))
+    half = float(_inv_cdf(np.array([0.5 + CENTRAL / 2]))[0])
+    values = {k: np.broadcast_to(np.asarray(given[k], dtype=np.float64), (n,)).copy()
+              for k in keys}
+    low, high = {}, {}
+    for j, i in enumerate(o):
+        k = model.keys[i]
+        values[k] = _values(model, k, mean[:, j])
+        low[k] = _values(model, k, mean[:, j] - half * sd[j])
+        high[k] = _values(model, k, mean[:, j] + half * sd[j])
+    return Prediction(values=values, given=tuple(keys), low=low, high=high)
+
+
+TERMS = ("survey", "template")
+# Keys ANSUR II has no variable for, predicted from the template's own proportions: each as the
+# template's value times the mean ratio of these keys to the template's.
+DERIVED = {"knee_girth": ("calf_girth", "thigh_girth"), "scye_length": ("back_length",)}
+
+
+@dataclass
+class Targets:
+    """A request completed for one template (`template_targets`).
+
+    requested : {key: (N,) mm} the keys asked for, in the template's terms (what it fits).
+    predicted : {key: (N,) mm} every other key, in the template's terms.
+    survey : {key: (N,) mm} every key the survey has, in its terms (asked for or predicted).
+    low, high : {key: (N,) mm} the survey's central 95% of each predicted key (its terms).
+    sex : the survey the prediction is from.
+    """
+
+    requested: dict[str, np.ndarray]
+    predicted: dict[str, np.ndarray]
+    survey: dict[str, np.ndarray]
+    low: dict[str, np.ndarray]
+    high: dict[str, np.ndarray]
+    sex: str
+
+
+def template_targets(given: dict[str, object], template: dict[str, float], sex: str,
+                     terms: str = "survey", models: dict[str, CopulaModel] | None = None
+                     ) -> Targets:
+    """Targets for a template from some measurements of a person {key: mm or (N,) mm}: the
+    keys not given predicted from the survey of `sex` given those that are (`predict`), so
+    that a partial request gives a plausible person, not the template's proportions with a
+    few keys changed (a taller body with the template's back length puts its height in its
+    neck). `terms`: the relative keys' (`relative_keys`) are ANSUR II's ('survey') or this
+    template's own, as `crowd measure` reports them ('template'); either way they reach the
+    template by `to_template`, and what is given in the template's terms is fitted as given.
+    Keys the survey has no variable for (DERIVED) follow the template's proportions."""
+    if terms not in TERMS:
+        raise PopulationError(f"terms must be one of {', '.join(TERMS)}, got {terms!r}")
+    if sex not in SEXES:
+        raise PopulationError(f"sex must be one of {', '.join(SEXES)}, got {sex!r}")
+    means = survey_means(sex)
+    model = (models or load_models())[sex]
+    given = {k: np.atleast_1d(np.asarray(v, dtype=np.float64)) for k, v in given.items()}
+    in_survey = dict(given) if terms == "survey" else from_template(given, template, means)
+    pred = predict(model, {k: v for k, v in in_survey.items() if k in model.keys})
+    full = {k: v for k, v in pred.values.items() if k not in EXTRA_COLUMNS}
+    mapped = to_template(full, template, means)
+    requested = {k: (given[k] if terms == "template" or k not in mapped else mapped[k])
+                 for k in given}
+    predicted = {k: np.asarray(v, dtype=np.float64) for k, v in mapped.items()
+                 if k not in given}
+    for key, by in DERIVED.items():
+        if key not in given:
+            ratio = np.mean([(requested.get(k, predicted.get(k)) / template[k]) for k in by],
+                            axis=0)
+            predicted[key] = template[key] * ratio
+    return Targets(requested=requested, predicted=predicted, survey=pred.values,
+                   low=pred.low, high=pred.high, sex=sex)
+
+
+def likelier_sex(values: dict[str, float], models: dict[str, CopulaModel] | None = None
+                 ) -> str:
+    """The sex whose survey makes a body of these measurements {key: mm} (survey terms) the
+    likelier: the copula's density of their normal scores (the marginals' own densities
+    aside, which differ little between the sexes next to the correlations)."""
+    models = models or load_models()
+    best, best_d = SEXES[0], np.inf
+    for sex in SEXES:
+        m = models[sex]
+        keys = [k for k in m.keys if k in values]
+        z = np.array([float(_scores(m, k, np.array([values[k]]))[0]) for k in keys])
+        c = m.correlation[np.ix_([m.keys.index(k) for k in keys], [m.keys.index(k)
+                                                                   for k in keys])]
+        d = float(z @ np.linalg.solve(c, z) + np.linalg.slogdet(c)[1])
+        if d < best_d:
+            best, best_d = sex, d
+    return best
+
+
 def percentiles(model: CopulaModel, key: str, values: np.ndarray) -> np.ndarray:
     """Survey percentile (0-100) of each value of `key` within this sex's distribution."""
     k = model.keys.index(key)
     probs = np.linspace(0.0, 100.0, model.quantiles.shape[1])
     q = model.quantiles[k]
     return np.interp(values, q, probs)
+
+
+def read_people_csv(path: str | Path) -> tuple[list[str], np.ndarray, dict[str, np.ndarray]]:
+    """A `crowd sample` CSV (or any with a header of person, sex and measurement keys, one
+    person a row, mm): (ids (N,), sex (N,) str, {key: (N,) mm}); columns that are no key
+    (weight_kg) are left out. PopulationError naming the file, row and column otherwise."""
+    from .landmarks import KEYS
+
+    path = Path(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = [r for r in csv.reader(f) if r]
+    except FileNotFoundError:
+        raise PopulationError(f"{path}: targets file not found") from None
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise PopulationError(f"{path}: not a CSV of people ({exc})") from None
+    if not rows or rows[0][:2] != ["person", "sex"]:
+        raise PopulationError(f"{path}: expected a header starting person,sex then keys (as "
+                              "crowd sample writes it)")
+    header = rows[0]
+    unknown = [h for h in header[2:] if h not in KEYS and h not in EXTRA_COLUMNS]
+    if unknown:
+        raise PopulationError(f"{path}: unknown column(s) {', '.join(unknown)}; keys: "
+                              + ", ".join(KEYS))
+    if len(rows) < 2:
+        raise PopulationError(f"{path}: no people (only a header)")
+    cols = {h: np.zeros(len(rows) - 1) for h in header[2:] if h in KEYS}
+    ids, sexes = [], []
+    for n, r in enumerate(rows[1:], start=2):
+        if len(r) != len(header):
+            raise PopulationError(f"{path}: row {n}: {len(r)} fields, the header has "
+                                  f"{len(header)}")
+        if r[1] not in SEXES:
+            raise PopulationError(f"{path}: row {n}: sex: expected one of "
+                                  f"{', '.join(SEXES)}, got {r[1]!r}")
+        ids.append(r[0])
+        sexes.append(r[1])
+        for h, v in zip(header[2:], r[2:], strict=True):
+            if h in cols:
+                try:
+                    cols[h][n - 2] = float(v)
+                except ValueError:
+                    raise PopulationError(f"{path}: row {n}: {h}: expected a number of mm, "
+                                          f"got {v!r}") from None
+    if len(set(ids)) != len(ids):
+        raise PopulationError(f"{path}: person ids repeat; each row needs its own")
+    return ids, np.array(sexes), cols
 
 
 def write_csv(path: str | Path, pop: Population) -> Path:

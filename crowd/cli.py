@@ -119,22 +119,34 @@ def cmd_measure(args: argparse.Namespace) -> int:
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
-    from .export import read_targets, survey_of, write_avatar
+    from .export import read_request, write_avatar, write_avatars
 
-    doc = write_avatar(args.template, read_targets(args.targets), args.out,
-                       report_path=args.report, best_effort=args.best_effort,
-                       survey=survey_of(args.targets))
-    print(f"wrote {doc['out']}" + (f" and {args.report}" if args.report else ""))
+    request = read_request(args.targets, sex=args.sex)
+    if args.out_dir:
+        if args.out or args.report:
+            raise CrowdError("--out-dir writes an avatar and a report per person; drop "
+                             "--out/--report")
+        print(f"fitting {len(request.ids)} people to {args.template}")
+        index = write_avatars(args.template, request, args.out_dir,
+                              best_effort=args.best_effort)
+        print(f"wrote {len(request.ids)} avatars and reports, and {index}")
+        return 0
+    if not args.out:
+        raise CrowdError("--out FILE.glb is needed (or --out-dir DIR for a CSV of people)")
+    doc = write_avatar(args.template, request, args.out, report_path=args.report,
+                       best_effort=args.best_effort)
+    print(f"wrote {doc['out']}" + (f" and {args.report}" if args.report else "")
+          + f" (measured {doc['measured']})")
     missed = []
     for key, m in doc["measurements"].items():
-        if m["requested"]:
-            mapped = (f"  (ANSUR II {m['survey']:.0f}, relative to the survey's mean)"
-                      if "survey" in m else "")
-            print(f"{key:<18} target {m['target']:>8.1f}  achieved {m['achieved']:>8.1f}  "
-                  f"error {m['error']:>+7.2f} mm{mapped}")
-            if abs(m["error"]) > 1.0:
-                missed.append(f"{key} off by {m['error']:+.1f} mm: "
-                              + m.get("why", "on the written mesh (float32 vertices)"))
+        what = "requested" if m["requested"] else "predicted"
+        mapped = (f"  (ANSUR II {m['survey']:.0f})" if "survey" in m
+                  and abs(m["survey"] - m["target"]) > 0.05 else "")
+        print(f"{key:<18} {what:<9} target {m['target']:>8.1f}  achieved {m['achieved']:>8.1f}"
+              f"  error {m['error']:>+7.2f} mm{mapped}")
+        if m["requested"] and abs(m["error"]) > 1.0:
+            missed.append(f"{key} off by {m['error']:+.1f} mm: "
+                          + m.get("why", "on the written mesh (float32 vertices)"))
     for miss in missed:
         print(f"crowd fit: best effort: {miss}", file=sys.stderr)
     return 0
@@ -245,12 +257,21 @@ def build_parser() -> argparse.ArgumentParser:
                                    "rigged, animated avatar as .glb")
     p.add_argument("template", help="a skinned humanoid .glb/.gltf")
     p.add_argument("--targets", required=True,
-                   help="JSON file {key: mm, ...} (keys: crowd measure's), or "
-                        "ansur2:<female|male>:<SubjectId> for an ANSUR II subject")
-    p.add_argument("--out", required=True, help="avatar .glb to write (never the template)")
+                   help='JSON file {key: mm, ...} (keys: crowd measure\'s; with a relative key, '
+                        'also "terms": "survey" or "template"; optional "sex"), a crowd sample '
+                        "CSV (one person a row; needs --out-dir), or "
+                        "ansur2:<female|male>:<SubjectId> for an ANSUR II subject. Keys not "
+                        "given are predicted from the survey given those that are")
+    p.add_argument("--out", help="avatar .glb to write (never the template)")
+    p.add_argument("--out-dir", help="for a CSV of people: the folder for <id>.glb, <id>.json "
+                                     "and index.csv")
+    p.add_argument("--sex", choices=["female", "male"],
+                   help="whose survey predicts the keys not given (default: the targets', "
+                        "else the one the template's measurements are likelier in)")
     p.add_argument("--report", help='JSON report to write: {"measurements": {key: {"target", '
-                                    '"achieved", "error", "requested", "why" (where missed)}}, '
-                                    '"params", ...}')
+                                    '"achieved", "error", "requested", "source" (requested or '
+                                    'predicted), "survey", "survey_95", "why" (where missed)}}, '
+                                    '"measured", "params", ...}')
     p.add_argument("--best-effort", action="store_true",
                    help="write the nearest body with per-key residuals instead of failing on "
                         "unreachable or contradictory targets")

@@ -29,7 +29,15 @@ import numpy as np
 
 from . import gltf_io
 from .animation import sample_clip
-from .anthropometry import ansur2_subject, relative_keys, survey_means, to_template
+from .anthropometry import (
+    SEXES,
+    TERMS,
+    ansur2_subject,
+    likelier_sex,
+    read_people_csv,
+    relative_keys,
+    template_targets,
+)
 from .body import PARAMS, BodyModel, build_model, deform
 from .errors import CrowdError
 from .fit import ACCURACY_MM, KEY_ID, Fit, FitError, fit
@@ -230,117 +238,216 @@ def _ansur2_spec(spec: str) -> tuple[str, str] | None:
     return parts[1], parts[2]
 
 
-def survey_of(spec: str) -> str | None:
-    """The sex whose ANSUR II survey a targets spec names (`write_avatar`'s survey), or None."""
-    subject = _ansur2_spec(spec)
-    return subject[0] if subject else None
+@dataclass
+class Request:
+    """People's measurements to fit, as read from a targets spec (`read_request`).
+
+    values : {key: (N,) mm}; terms : 'survey' | 'template', the terms of its relative keys
+        (`crowd.anthropometry.relative_keys`); sex : (N,) 'female' | 'male' per person, or
+        None for the template's own; ids : (N,) names for the people (file names of a batch).
+    """
+
+    values: dict[str, np.ndarray]
+    terms: str
+    sex: np.ndarray | None
+    ids: list[str]
 
 
-def read_targets(spec: str) -> dict[str, float]:
-    """Targets from a JSON file `{key: mm, ...}` or `ansur2:<female|male>:<SubjectId>`.
+def read_request(spec: str, sex: str | None = None) -> Request:
+    """The request a `--targets` spec names: an ANSUR II subject (`ansur2:<sex>:<SubjectId>`,
+    survey terms), a `crowd sample` CSV (one person a row, survey terms, each row's sex), or a
+    JSON object `{key: mm, ...}` with optional fields "terms" ('survey': ANSUR II's
+    definitions, or 'template': the template's own, as `crowd measure` reports them) and
+    "sex" (whose survey predicts the keys not given). A JSON file with a relative key must say
+    its terms. `sex` overrides the spec's.
 
-    CrowdError naming the file and the key for unreadable files, non-objects and non-numbers.
+    CrowdError naming the file, the field and what was expected for anything else.
     """
     subject = _ansur2_spec(spec)
     if subject is not None:
-        return ansur2_subject(*subject)
+        values = {k: np.array([v]) for k, v in ansur2_subject(*subject).items()}
+        return Request(values, "survey", np.array([sex or subject[0]]), [subject[1]])
     path = Path(spec)
+    if path.suffix.lower() == ".csv":
+        ids, sexes, values = read_people_csv(path)
+        return Request(values, "survey", np.full(len(ids), sex) if sex else sexes, ids)
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise CrowdError(f"{path}: targets file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise CrowdError(f"{path}: not a JSON targets file ({exc})") from None
     if not isinstance(doc, dict) or not doc:
         raise CrowdError(f"{path}: expected a JSON object {{key: mm, ...}} with keys from "
                          + ", ".join(KEYS))
-    out = {}
+    terms = doc.pop("terms", None)
+    given_sex = doc.pop("sex", None)
+    if terms is not None and terms not in TERMS:
+        raise CrowdError(f"{path}: terms: expected one of {', '.join(map(repr, TERMS))}, got "
+                         f"{terms!r}")
+    if given_sex is not None and given_sex not in SEXES:
+        raise CrowdError(f"{path}: sex: expected one of {', '.join(map(repr, SEXES))}, got "
+                         f"{given_sex!r}")
+    values = {}
     for k, v in doc.items():
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise CrowdError(f"{path}: {k}: expected a number of mm, got {v!r}")
-        out[k] = float(v)
-    return out
+        values[k] = np.array([float(v)])
+    relative = sorted(k for k in values if k in relative_keys())
+    if relative and terms is None:
+        raise CrowdError(
+            f"{path}: {', '.join(relative)}: relative key(s), measured otherwise than "
+            "ANSUR II measured them: say which terms the file's values "
+            'are in with "terms": "survey" (ANSUR II\'s, mapped to the template as ratios to '
+            'the survey\'s mean) or "terms": "template" (the template\'s own, as crowd '
+            "measure reports them)")
+    chosen = sex or given_sex
+    return Request(values, terms or "survey", None if chosen is None else np.array([chosen]),
+                   [path.stem])
 
 
-def report(fitted: Fit, achieved: np.ndarray, model: BodyModel, body: Template,
-           extra: dict | None = None, survey: dict[str, float] | None = None) -> dict:
-    """The JSON report of one fitted body: per key target, achieved (measured on the written
-    mesh), error (mm) and whether it was requested, plus why a key is off its target (the
-    fit's reason, `Fit.why`) and the survey's own value where a survey value was mapped to the
-    target (`survey`, `to_template`); the parameters; notes."""
+def request_targets(model: BodyModel, request: Request) -> list:
+    """The request completed for the template, person by person in one batch: requested
+    {key: (N,) mm} and predicted {key: (N,) mm} in the template's terms, the survey terms of
+    every key {key: (N,) mm}, the predicted keys' survey ranges (low, high), and each
+    person's sex. People without a sex take the one whose survey the template looks like."""
+    own = model.measurer.as_dict(model.measurer.values)
+    n = len(request.ids)
+    sexes = request.sex
+    if sexes is None:
+        rel = relative_keys()
+        sexes = np.full(n, likelier_sex({k: v for k, v in own.items() if k not in rel}))
+    requested = {k: np.zeros(n) for k in request.values}
+    predicted: dict[str, np.ndarray] = {}
+    survey: dict[str, np.ndarray] = {}
+    low: dict[str, np.ndarray] = {}
+    high: dict[str, np.ndarray] = {}
+    for sex in np.unique(sexes):
+        rows = np.nonzero(sexes == sex)[0]
+        t = template_targets({k: v[rows] for k, v in request.values.items()}, own, str(sex),
+                             request.terms)
+        for src, dst in ((t.requested, requested), (t.predicted, predicted),
+                         (t.survey, survey), (t.low, low), (t.high, high)):
+            for k, v in src.items():
+                dst.setdefault(k, np.full(n, np.nan))[rows] = v
+    return [requested, predicted, survey, low, high, sexes]
+
+
+def report(fitted: Fit, i: int, achieved: np.ndarray, model: BodyModel, body: Template,
+           completed: list, measured: str, extra: dict | None = None) -> dict:
+    """The JSON report of fitted body i: per key its target, achieved (`measured` says how:
+    a fresh analysis of the written file), error (mm), whether it was requested or predicted
+    (and for a predicted key, the survey's central 95% given the requested ones), the survey's
+    own value where the survey has the key, why a key is off (`Fit.why`); the parameters."""
+    _, predicted, survey, low, high, sexes = completed
     meas = {}
     for j, k in enumerate(KEYS):
-        t, a = float(fitted.target[0, j]), float(achieved[j])
+        t, a = float(fitted.target[i, j]), float(achieved[j])
+        src = "requested" if fitted.requested[j] else ("predicted" if k in predicted
+                                                       else "template")
         meas[k] = {"target": round(t, 3), "achieved": round(a, 3), "error": round(a - t, 3),
-                   "requested": bool(fitted.requested[j])}
-        if k in fitted.why[0]:
-            meas[k]["why"] = fitted.why[0][k]
-        if survey and k in survey:
-            meas[k]["survey"] = round(float(survey[k]), 3)
+                   "requested": bool(fitted.requested[j]), "source": src}
+        if k in survey and np.isfinite(survey[k][i]):
+            meas[k]["survey"] = round(float(survey[k][i]), 3)
+        if k in low and np.isfinite(low[k][i]):
+            meas[k]["survey_95"] = [round(float(low[k][i]), 1), round(float(high[k][i]), 1)]
+        if k in fitted.why[i]:
+            meas[k]["why"] = fitted.why[i][k]
     err = [abs(meas[k]["error"]) for k in KEYS if meas[k]["requested"]]
-    out = {"template": model.name, "measurements": meas,
-           "max_error_mm": round(max(err), 3) if err else 0.0,
-           "converged": bool(fitted.converged[0]),
+    out = {"template": model.name, "sex": str(sexes[i]), "measured": measured,
+           "measurements": meas, "max_error_mm": round(max(err), 3) if err else 0.0,
+           "converged": bool(fitted.converged[i]),
            "params": body.extras["params"], "leg_ratio": body.extras["leg_ratio"],
            "notes": list(model.notes)}
     out.update(extra or {})
     return out
 
 
-def write_avatar(template: str | Path, targets: dict[str, float], out: str | Path,
-                 report_path: str | Path | None = None, best_effort: bool = False,
-                 survey: str | None = None) -> dict:
-    """Fit the template at `template` to `targets` {key: mm}, write the avatar .glb at `out`
-    (atomically) and, with report_path, the JSON report; returns the report.
-
-    survey : 'female' | 'male' when `targets` are an ANSUR II person's measurements (the
-        `ansur2:` targets): they are mapped to the template (`to_template`) before fitting,
-        and the report keeps the survey's value of each key so mapped.
-
-    Raises CrowdError when `out` (or the report) would overwrite the template, FitError for bad
-    or unreachable targets (unless best_effort).
-    """
-    template, out = Path(template), Path(out)
-    for what, path in (("--out", out), ("--report", report_path)):
-        if path is not None and Path(path).resolve() == template.resolve():
-            raise CrowdError(f"{what} {path} is the template itself; refusing to overwrite it")
-    if report_path is not None and Path(report_path).resolve() == out.resolve():
-        raise CrowdError(f"--report {report_path} is the avatar file --out")
-    tpl = gltf_io.load(template)
-    model = build_model(tpl)
-    given = None
-    if survey is not None:
-        given = {k: v for k, v in targets.items() if k in relative_keys()}
-        targets = to_template(targets, model.measurer.as_dict(model.measurer.values),
-                              survey_means(survey))
-    fitted = fit(model, targets, best_effort=best_effort)
-    body = avatar(model, fitted.params[0], name=f"{tpl.name} fitted")
+def _written(model: BodyModel, fitted: Fit, i: int, out: Path, completed: list,
+             best_effort: bool, extra: dict) -> dict:
+    """Write body i of a fit as the avatar `out` and make its report: a fresh analysis of
+    the file as written (its own rig, segments and slices, knowing nothing of the template or
+    the fit), what anyone measuring it finds. A best-effort body can be too far from any
+    person for that (a crotch above its waist); its report then gives the template's rules
+    evaluated on it, and says so."""
+    tpl = model.template
+    body = avatar(model, fitted.params[i], name=f"{tpl.name} fitted")
     gltf_io.save(body, out)
     written = gltf_io.load(out)
     if written.num_vertices != tpl.num_vertices:
         raise CrowdError(f"{out}: read back {written.num_vertices} vertices, wrote "
                          f"{tpl.num_vertices}")
-    # The report is a fresh analysis of the file as written (its own rig, segments and
-    # slices, knowing nothing of the template or the fit): what anyone measuring it finds.
-    # A best-effort body can be too far from any person for that (a crotch above its waist);
-    # its report then gives the template's rules evaluated on it, and says so.
     try:
         achieved = analyse(written).values
         measured = f"afresh on {out} (crowd measure)"
     except CrowdError as exc:
         if not best_effort:
             raise
-        achieved = fitted.achieved[0]
+        achieved = fitted.achieved[i]
         measured = (f"by the template's rules on the fitted body: a fresh analysis of {out} "
                     f"failed ({exc})")
-    doc = report(fitted, achieved, model, body, {"out": str(out), "measured": measured},
-                 survey=given)
+    doc = report(fitted, i, achieved, model, body, completed, measured,
+                 {"out": str(out), **extra})
     if not best_effort:
         miss = [k for k in KEYS if fitted.requested[KEY_ID[k]]
                 and not abs(doc["measurements"][k]["error"]) <= ACCURACY_MM]
         if miss:
             raise FitError(f"{out}: measured afresh on the written file, {', '.join(miss)} "
                            f"missed the target by more than {ACCURACY_MM} mm", miss)
+    return doc
+
+
+def _refuse_overwrite(template: Path, *paths) -> None:
+    for what, path in paths:
+        if path is not None and Path(path).resolve() == template.resolve():
+            raise CrowdError(f"{what} {path} is the template itself; refusing to overwrite it")
+
+
+def write_avatar(template: str | Path, request: Request, out: str | Path,
+                 report_path: str | Path | None = None, best_effort: bool = False) -> dict:
+    """Fit the template at `template` to one person's `request` (the keys not given predicted
+    from the survey, `request_targets`), write the avatar .glb at `out` (atomically) and,
+    with report_path, the JSON report; returns the report.
+
+    Raises CrowdError when `out` (or the report) would overwrite the template, FitError for bad
+    or unreachable requested targets (unless best_effort).
+    """
+    template, out = Path(template), Path(out)
+    _refuse_overwrite(template, ("--out", out), ("--report", report_path))
+    if report_path is not None and Path(report_path).resolve() == out.resolve():
+        raise CrowdError(f"--report {report_path} is the avatar file --out")
+    if len(request.ids) != 1:
+        raise CrowdError(f"{len(request.ids)} people to fit: give --out-dir for a batch")
+    model = build_model(gltf_io.load(template))
+    completed = request_targets(model, request)
+    fitted = fit(model, completed[0], best_effort=best_effort, predicted=completed[1])
+    doc = _written(model, fitted, 0, out, completed, best_effort, {})
     if report_path is not None:
         atomic_write_text(report_path, json.dumps(doc, indent=2) + "\n")
     return doc
+
+
+def write_avatars(template: str | Path, request: Request, out_dir: str | Path,
+                  best_effort: bool = False, log=print) -> Path:
+    """Fit every person of `request` to the template in one batch and write, in `out_dir`,
+    `<id>.glb` and `<id>.json` (its report, as `write_avatar`'s) per person and `index.csv`
+    (id, sex, files, converged, the largest requested error); returns the index's path.
+    People the fit cannot reach are written with best_effort, else the FitError names them
+    before anything is written."""
+    template, out_dir = Path(template), Path(out_dir)
+    model = build_model(gltf_io.load(template))
+    completed = request_targets(model, request)
+    fitted = fit(model, completed[0], best_effort=best_effort, predicted=completed[1])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    lines = ["id,sex,avatar,report,converged,max_error_mm"]
+    for i, pid in enumerate(request.ids):
+        name = "".join(c if c.isalnum() or c in "-_." else "_" for c in str(pid)) or str(i)
+        out, rep = out_dir / f"{name}.glb", out_dir / f"{name}.json"
+        _refuse_overwrite(template, ("--out-dir", out), ("--out-dir", rep))
+        doc = _written(model, fitted, i, out, completed, True, {"id": str(pid)})
+        atomic_write_text(rep, json.dumps(doc, indent=2) + "\n")
+        lines.append(f"{pid},{doc['sex']},{out.name},{rep.name},{doc['converged']},"
+                     f"{doc['max_error_mm']}")
+        log(f"  {i + 1}/{len(request.ids)} {out.name}: max error {doc['max_error_mm']:.2f} mm"
+            + ("" if doc["converged"] else " (best effort)"))
+    return atomic_write_text(out_dir / "index.csv", "\n".join(lines) + "\n")

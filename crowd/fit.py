@@ -113,6 +113,8 @@ KEY_ID = {k: i for i, k in enumerate(KEYS)}
 # residual in mm by this: the crotch curves give way before the heights and girths.
 COMPROMISE_WEIGHT = {"front_lower_torso": 0.1, "back_lower_torso": 0.1}
 _WEIGHT = np.array([COMPROMISE_WEIGHT.get(k, 1.0) for k in KEYS])
+# ... and keys not asked for (predicted or held) by this: they give way to those asked for.
+SOFT_WEIGHT = 0.1
 # Key param column order: row i of the Jacobian is key i, column j is the multiplier of key j.
 _COLUMN = np.array([PARAM_ID[KEY_PARAM[k]] for k in KEYS])
 # (2, 21) lower and upper bound of each key's multiplier.
@@ -134,10 +136,12 @@ class Fit:
     """The fitted bodies.
 
     params : (N, P) float64 multipliers in `crowd.body.PARAMS` order.
-    target : (N, 21) float64 mm, the targets (the template's values where not requested).
-    achieved : (N, 21) float64 mm measured on the fitted bodies' proxies.
+    target : (N, 21) float64 mm, the targets (where not requested, the predicted values or the
+        template's).
+    achieved : (N, 21) float64 mm measured on the fitted bodies, by the measurer's rules.
     requested : (21,) bool, the keys the caller asked for.
-    converged : (N,) bool, every key within ACCURACY_MM (always true unless best_effort).
+    converged : (N,) bool, every requested key within ACCURACY_MM (always true unless
+        best_effort).
     iterations : solver iterations of the slowest body.
     why : per body, {key: why it is off by more than ACCURACY_MM} (empty where converged).
     """
@@ -178,13 +182,16 @@ def _bodies(ids: np.ndarray) -> str:
     return "body " + ", ".join(str(int(i)) for i in ids[:5]) + more
 
 
-def full_targets(model: BodyModel, targets: Mapping[str, object], contradictions: bool = True
+def full_targets(model: BodyModel, targets: Mapping[str, object], contradictions: bool = True,
+                 predicted: Mapping[str, object] | None = None
                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Validate `targets` {key: mm or (N,) mm} and complete them with the template's values.
+    """Validate `targets` {key: mm or (N,) mm} and complete them: with `predicted` {key: mm or
+    (N,) mm} where given (the keys not asked for, as the survey predicts them), else with the
+    template's values.
 
     Returns target (N, 21) float64 and requested (21,) bool. FitError names unknown keys,
     keys with NaN, infinite or non-positive values, keys whose arrays disagree in length, and
-    (with contradictions) contradictory keys (held template values are named as such).
+    (with contradictions) requested keys that contradict one another.
     """
     if not isinstance(targets, Mapping) or not targets:
         raise FitError("targets must be a non-empty mapping {key: mm}; keys: "
@@ -193,8 +200,9 @@ def full_targets(model: BodyModel, targets: Mapping[str, object], contradictions
     if unknown:
         raise FitError(f"unknown measurement key(s) {', '.join(map(repr, unknown))}; keys: "
                        + ", ".join(KEYS), unknown)
+    soft = {k: v for k, v in (predicted or {}).items() if k not in targets}
     cols = {}
-    for k, v in targets.items():
+    for k, v in {**soft, **targets}.items():
         try:
             a = np.atleast_1d(np.asarray(v, dtype=np.float64))
         except (TypeError, ValueError):
@@ -218,7 +226,7 @@ def full_targets(model: BodyModel, targets: Mapping[str, object], contradictions
     requested = np.zeros(len(KEYS), dtype=bool)
     for k, a in cols.items():
         target[:, KEY_ID[k]] = a
-        requested[KEY_ID[k]] = True
+        requested[KEY_ID[k]] = k in targets
     if contradictions:
         _check_consistent(target, requested)
     return target, requested
@@ -255,14 +263,12 @@ def _contradictions(target: np.ndarray) -> list[tuple[tuple[str, ...], np.ndarra
 
 
 def _check_consistent(target: np.ndarray, requested: np.ndarray) -> None:
-    """FitError for the first contradiction (`_contradictions`) among requested keys."""
-    def name(k: str) -> str:
-        return k if requested[KEY_ID[k]] else f"{k} (the template's, not requested)"
-
+    """FitError for the first contradiction (`_contradictions`) among requested keys alone:
+    one a key not asked for takes part in gives way to the fit's compromise instead."""
     for keys, bad, why in _contradictions(target):
-        if bad.any() and any(requested[KEY_ID[k]] for k in keys):
-            raise FitError(f"contradictory targets {', '.join(name(k) for k in keys)} "
-                           f"({_bodies(bad)}): {why}", list(keys))
+        if bad.any() and all(requested[KEY_ID[k]] for k in keys):
+            raise FitError(f"contradictory targets {', '.join(keys)} ({_bodies(bad)}): {why}",
+                           list(keys))
 
 
 def _reasons(target: np.ndarray, params: np.ndarray, residual: np.ndarray, need: np.ndarray,
@@ -524,8 +530,8 @@ def _levenberg_broyden(f, x: np.ndarray, jac: np.ndarray,
     return x, r, it
 
 
-def _solve(model: BodyModel, target: np.ndarray, tol: float, max_iter: int
-           ) -> tuple[np.ndarray, np.ndarray, int]:
+def _solve(model: BodyModel, target: np.ndarray, tol: float, max_iter: int,
+           key_weight: np.ndarray = _WEIGHT) -> tuple[np.ndarray, np.ndarray, int]:
     """Multipliers (N, P) for targets (N, 21) mm, their measurements (N, 21) mm (float32
     proxies: about 0.1 um from float64) and the iterations run.
 
@@ -555,7 +561,7 @@ def _solve(model: BodyModel, target: np.ndarray, tol: float, max_iter: int
         jac = np.repeat(j0[None], n, axis=0)
     # Residuals weighted as mm (log residual x target) times the key's weight, in metres so
     # they stay near the log residuals' scale.
-    weight = target * _WEIGHT / 1000.0
+    weight = target * key_weight / 1000.0
     jac *= weight[:, :, None]
 
     # Each body's girth hulls from its last evaluation (at first the mean body's): steps are
@@ -577,29 +583,37 @@ def _solve(model: BodyModel, target: np.ndarray, tol: float, max_iter: int
 
 def fit(template_or_model: Template | BodyModel, targets: Mapping[str, object],
         best_effort: bool = False, tol: float = TOL_MM,
-        max_iterations: int = MAX_ITERATIONS) -> Fit:
+        max_iterations: int = MAX_ITERATIONS,
+        predicted: Mapping[str, object] | None = None) -> Fit:
     """Body parameters whose deformed bodies measure `targets`.
 
     template_or_model : a Template (analysed here with `crowd.body.build_model`) or a
         BodyModel (reuse it when fitting many times).
-    targets : {key: mm} or {key: (N,) mm}, any subset of `crowd.landmarks.KEYS`; the other
-        keys are held at the template's values.
+    targets : {key: mm} or {key: (N,) mm}, any subset of `crowd.landmarks.KEYS`.
+    predicted : {key: mm or (N,) mm} for keys not in targets: what the body should measure
+        there where it can (`crowd.anthropometry.template_targets`: the survey's prediction
+        given the targets). Keys in neither are held at the template's values. Such keys
+        give way to the requested ones (SOFT_WEIGHT) and never refuse a fit: a body that
+        misses one is still converged.
     best_effort : return the nearest bodies with their residuals instead of raising FitError
-        for contradictory targets or keys that cannot be reached within ACCURACY_MM.
+        for contradictory targets or requested keys that cannot be reached within
+        ACCURACY_MM.
     Returns a Fit. Raises FitError for bad or contradictory targets (naming the keys), and
     without best_effort for unreachable ones (naming the keys, bodies and residuals).
     """
     model = _model(template_or_model)
-    target, requested = full_targets(model, targets, contradictions=not best_effort)
+    target, requested = full_targets(model, targets, contradictions=not best_effort,
+                                     predicted=predicted)
     need, reachable = _linear_reach(model, target)
     out = (need < _BOUNDS[0] * (1.0 - RANGE_SLACK)) | (need > _BOUNDS[1] * (1.0 + RANGE_SLACK))
-    if out.any() and not best_effort:
-        keys = [KEYS[j] for j in np.nonzero(out.any(axis=0))[0]]
+    if (out & requested).any() and not best_effort:
+        out_req = out & requested
+        keys = [KEYS[j] for j in np.nonzero(out_req.any(axis=0))[0]]
         parts = []
         for k in keys:
             j = KEY_ID[k]
-            worst = int(np.argmax(np.abs(np.log(need[:, j])) * out[:, j]))
-            parts.append(f"{k}: {_bodies(out[:, j])}, target {target[worst, j]:.1f} mm "
+            worst = int(np.argmax(np.abs(np.log(need[:, j])) * out_req[:, j]))
+            parts.append(f"{k}: {_bodies(out_req[:, j])}, target {target[worst, j]:.1f} mm "
                          f"(template {model.measurer.values[j]:.1f}) needs its multiplier "
                          f"({KEY_PARAM[k]}) near {need[worst, j]:.3g} (to first order), outside "
                          f"[{_BOUNDS[0, j]}, {_BOUNDS[1, j]}]")
@@ -607,12 +621,13 @@ def fit(template_or_model: Template | BodyModel, targets: Mapping[str, object],
     # Best effort aims at what the multipliers can reach, so one impossible key does not drag
     # the whole body along; the residuals are still against the targets asked for.
     aim = np.where(out.any(axis=1, keepdims=True), reachable, target)
-    params, achieved, it = _solve(model, aim, tol, max_iterations)
+    params, achieved, it = _solve(model, aim, tol, max_iterations,
+                                  _WEIGHT * np.where(requested, 1.0, SOFT_WEIGHT))
     residual = achieved - target
     why = _reasons(target, params, residual, need, out)
-    converged = np.array([not w for w in why])
+    converged = np.array([not any(requested[KEY_ID[k]] for k in w) for w in why])
     if not best_effort and not converged.all():
-        miss = np.abs(residual) > ACCURACY_MM
+        miss = (np.abs(residual) > ACCURACY_MM) & requested
         parts = []
         for j in np.nonzero(miss.any(axis=0))[0]:
             rows = miss[:, j]

@@ -124,6 +124,10 @@ UPPER_ARM_AT = 0.5           # fraction of shoulder -> elbow where the upper arm
 # give adult biacromial breadths with it too (364 and 435 mm).
 ACROMION_ABOVE_SHOULDER = 0.021
 ACROMION_OUTSIDE_SHOULDER = 0.018
+# The cervicale, where ANSUR's waist back length ends, 15 mm above the neck joint at 1.67 m
+# (as WAIST_FRACTION takes it): ending at the joint's level read the mannequins built to the
+# survey's means 0.3-0.7 SD short.
+CERVICALE_ABOVE_NECK = 0.009
 SCAN_STEPS = 16              # candidate planes per searched level; then as many again, finer
 GOLDEN_STEPS = 12            # then golden-section steps round the best (0.3% of a fine step)
 # Stature's ends: the highest of this many head vertices, the lowest of this many vertices
@@ -197,8 +201,9 @@ LANDMARKS: tuple[Landmark, ...] = (
     Landmark("waist_height", 16, "L", "waistheightomphalion", "119",
              "height of the waist level above the soles"),
     Landmark("back_length", 17, "L", "waistbacklength", "111",
-             "surface length along the back's midline from the waist level up to the neck "
-             "joint's level (ANSUR: cervicale to waist; Table 1: neck to spine joint)"),
+             "surface length along the back's midline from the waist level up to the "
+             "cervicale's, 0.9% of stature (15 mm) above the neck joint (ANSUR: cervicale to "
+             "waist; Table 1: neck to spine joint)"),
     Landmark("upper_arm_length", 18, "L", "acromionradialelength", "92",
              "acromion to the elbow joint with the arm hanging: the acromion's height above the "
              "shoulder joint, 2.1% of stature (35 mm), plus the joint-to-joint length (ANSUR: "
@@ -712,9 +717,12 @@ def analyse(template: Template, rig: Rig | None = None,
         raise LandmarkError(an.name, "back_length", "the mid-sagittal section has no curve up "
                                                     "the back from the waist to the neck joint")
     spine_ids = an.proxies.chain(sag, spine)
+    cervicale = Level("sum", parts=(at_joint("neck"), top, floor),
+                      weights=(1.0, CERVICALE_ABOVE_NECK, -CERVICALE_ABOVE_NECK))
+    cervicale_h = neck_h + CERVICALE_ABOVE_NECK * stature
     prog["back_length"] = Curve(
-        spine_ids, "whole", bottom=waist, top=at_joint("neck"),
-        home=spine_ids[(sag_h[spine] >= waist_h) & (sag_h[spine] <= neck_h)])
+        spine_ids, "whole", bottom=waist, top=cervicale,
+        home=spine_ids[(sag_h[spine] >= waist_h) & (sag_h[spine] <= cervicale_h)])
 
     def tape(c: Chain) -> float:
         return an.hull(c)[0]

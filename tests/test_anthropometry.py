@@ -16,8 +16,11 @@ from crowd.anthropometry import (
     TABLE2_AS_PRINTED,
     PopulationError,
     from_template,
+    likelier_sex,
     load_models,
     percentiles,
+    predict,
+    read_people_csv,
     read_survey,
     relative_keys,
     sample_population,
@@ -176,3 +179,48 @@ def test_survey_means_sources():
     with pytest.raises(PopulationError, match="source must be one of"):
         survey_means("male", "caesar")
 
+
+
+def test_the_conditional_predicts_the_rest_of_a_body():
+    """Given a stature, the copula's conditional: the given key as given, every other key at
+    its conditional median, inside its central 95%, taller people longer-limbed; given
+    nothing, the survey's medians; given a whole sampled person, that person."""
+    m = load_models()["female"]
+    tall, short = predict(m, {"body_height": 1750.0}), predict(m, {"body_height": 1500.0})
+    assert tall.given == ("body_height",) and tall.values["body_height"][0] == 1750.0
+    for k in ("inside_leg", "forearm_length", "back_length"):
+        assert tall.values[k][0] > short.values[k][0]
+        assert tall.low[k][0] < tall.values[k][0] < tall.high[k][0]
+    median = predict(m, {})
+    k = m.keys.index("waist_girth")
+    assert median.values["waist_girth"][0] == pytest.approx(m.quantiles[k, 100], abs=1e-6)
+    pop = sample_population(5, "female", seed=3)
+    whole = predict(m, {k: pop.column(k) for k in pop.keys})
+    assert whole.low == {} and np.allclose(whole.values["hip_girth"], pop.column("hip_girth"))
+
+
+def test_the_likelier_sex_of_typical_bodies():
+    for sex in ("female", "male"):
+        assert likelier_sex(survey_means(sex)) == sex
+
+
+def test_a_people_csv_reads_back_and_bad_ones_are_named(tmp_path):
+    pop = sample_population(4, "mixed", seed=1)
+    from crowd.anthropometry import write_csv
+
+    path = write_csv(tmp_path / "p.csv", pop)
+    ids, sex, cols = read_people_csv(path)
+    assert ids == ["0", "1", "2", "3"] and list(sex) == list(pop.sex)
+    assert "weight_kg" not in cols
+    assert np.allclose(cols["waist_girth"], pop.column("waist_girth"), atol=0.051)
+    lines = path.read_text().splitlines()
+    for text, says in ((lines[0].replace("waist_girth", "waist") + "\n" + lines[1],
+                        r"unknown column\(s\) waist;"),
+                       (lines[0] + "\n" + lines[1].replace("female", "f", 1)
+                        .replace("male", "m", 1), "row 2: sex"),
+                       (lines[0], "no people"),
+                       ("id,sex\n1,female", "header starting person,sex")):
+        bad = tmp_path / "bad.csv"
+        bad.write_text(text + "\n")
+        with pytest.raises(PopulationError, match=says):
+            read_people_csv(bad)

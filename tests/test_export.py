@@ -127,7 +127,8 @@ def test_the_template_is_never_overwritten(template, tmp_path, capsys):
 def test_bad_targets_fail_clearly_and_write_nothing(template, tmp_path, capsys):
     out = tmp_path / "avatar.glb"
     bad = tmp_path / "bad.json"
-    for doc, says in (({"inside_leg": 1000.0}, "contradictory targets inside_leg"),
+    for doc, says in (({"inside_leg": 1000.0, "waist_height": 990.0},
+                       "contradictory targets inside_leg"),
                       ({"waist": 800}, "unknown measurement key(s) 'waist'"),
                       ({"waist_girth": "wide"}, "waist_girth: expected a number of mm"),
                       ([1, 2], "expected a JSON object")):
@@ -163,7 +164,9 @@ def test_an_ansur_subject_as_targets(template, female, tmp_path, capsys, monkeyp
     doc = json.loads(report.read_text())
     meas = doc["measurements"]
     assert meas["body_height"]["target"] == survey.columns["stature"][0]
-    assert "survey" not in meas["body_height"]
+    assert meas["body_height"]["survey"] == meas["body_height"]["target"]   # as ANSUR tapes it
+    assert meas["body_height"]["source"] == "requested"
+    assert meas["knee_girth"]["source"] == "predicted"     # no ANSUR II variable
     # The back crotch curve goes to the template as the subject's rise plus their excess over
     # it in proportion to the survey's mean excess; the report keeps the subject's own
     # posterior crotch length beside it.
@@ -241,3 +244,77 @@ def test_a_written_avatar_measures_what_its_report_says(template_path, girths, l
         assert abs(fresh[k] - doc["measurements"][k]["achieved"]) <= 0.01, k
         if k in targets:
             assert abs(fresh[k] - targets[k]) <= 1.0, k
+
+
+def test_a_partial_request_gives_a_plausible_person(template, tmp_path):
+    """Only a stature on the female mannequin: every other key is the survey's prediction for
+    a woman that tall, inside the survey's central 95% given her stature, and the bones grow
+    alike (no neck taking the height, as when the other keys were held at the template's:
+    neck 1.41 x). The report says which keys were asked for."""
+    spec, out, report = tmp_path / "t.json", tmp_path / "a.glb", tmp_path / "r.json"
+    spec.write_text(json.dumps({"body_height": 1700}))
+    assert main(["fit", str(template), "--targets", str(spec), "--out", str(out),
+                 "--report", str(report)]) == 0
+    doc = json.loads(report.read_text())
+    meas = doc["measurements"]
+    assert [k for k, m in meas.items() if m["requested"]] == ["body_height"]
+    assert all(m["source"] == "predicted" for k, m in meas.items() if k != "body_height")
+    relative = anthropometry.relative_keys()
+    for k, m in meas.items():
+        if "survey_95" in m and k not in relative:
+            lo, hi = m["survey_95"]
+            assert lo <= m["achieved"] <= hi, (k, m)
+    lengths = [v for k, v in doc["params"].items() if k.endswith("_length")]
+    assert max(lengths) / min(lengths) <= 1.10
+    assert doc["sex"] == "female" and abs(meas["body_height"]["error"]) <= 1.0
+
+
+def test_a_csv_of_people_is_fitted_in_one_batch(template, tmp_path, capsys):
+    """`crowd sample`'s CSV (survey terms, each row its own sex) fitted at once: an avatar and
+    a report per person, measured afresh, and an index; the relative keys mapped to the
+    template as for an ANSUR II subject, so a survey's chest breadth is not taken for the
+    template's full chest width."""
+    people = tmp_path / "people.csv"
+    assert main(["sample", "--count", "3", "--seed", "4", "--out", str(people)]) == 0
+    out_dir = tmp_path / "fitted"
+    assert main(["fit", str(template), "--targets", str(people), "--out-dir",
+                 str(out_dir)]) == 0
+    capsys.readouterr()
+    rows = (out_dir / "index.csv").read_text().splitlines()
+    assert rows[0] == "id,sex,avatar,report,converged,max_error_mm" and len(rows) == 4
+    sexes = [r.split(",")[1] for r in (people.read_text().splitlines()[1:])]
+    for row, sex in zip(rows[1:], sexes, strict=True):
+        pid, got_sex, glb, rep, conv, err = row.split(",")
+        doc = json.loads((out_dir / rep).read_text())
+        assert got_sex == sex == doc["sex"] and conv == "True" and float(err) <= 1.0
+        assert doc["measured"].startswith("afresh on")
+        cw = doc["measurements"]["chest_width"]
+        assert cw["requested"] and cw["survey"] != cw["target"]
+        assert gltf_io.load(out_dir / glb).num_vertices > 0
+    assert main(["fit", str(template), "--targets", str(people), "--out",
+                 str(tmp_path / "one.glb")]) == 2
+    assert "--out-dir" in capsys.readouterr().err
+
+
+def test_relative_keys_say_which_terms_they_are_in(template, tmp_path, capsys, female):
+    """A JSON file with a relative key and no "terms" is refused with the choice named;
+    "template" fits the value as given, "survey" maps it to the template."""
+    spec, out = tmp_path / "t.json", tmp_path / "a.glb"
+    spec.write_text(json.dumps({"chest_width": 300.0}))
+    assert main(["fit", str(template), "--targets", str(spec), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert 'chest_width' in err and '"terms": "survey"' in err and '"terms": "template"' in err
+    assert not out.exists()
+    base = female[1].measurer.as_dict(female[1].measurer.values)
+    mean = anthropometry.survey_means("female")
+    for terms, want in (("template", 300.0), ("survey", 300.0 * base["chest_width"]
+                                              / mean["chest_width"])):
+        spec.write_text(json.dumps({"terms": terms, "chest_width": 300.0}))
+        report = tmp_path / f"{terms}.json"
+        assert main(["fit", str(template), "--targets", str(spec), "--out", str(out),
+                     "--report", str(report)]) == 0
+        m = json.loads(report.read_text())["measurements"]["chest_width"]
+        assert m["target"] == pytest.approx(want, abs=1e-3) and abs(m["error"]) <= 1.0
+    spec.write_text(json.dumps({"terms": "theirs", "chest_width": 300.0}))
+    assert main(["fit", str(template), "--targets", str(spec), "--out", str(out)]) == 2
+    assert "terms: expected one of 'survey', 'template'" in capsys.readouterr().err

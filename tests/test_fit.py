@@ -14,6 +14,7 @@ from crowd.anthropometry import (
     ansur2_survey,
     survey_keys,
     survey_means,
+    template_targets,
     to_template,
 )
 from crowd.body import KEY_PARAM, PARAM_ID, build_model, deform
@@ -62,18 +63,20 @@ def test_ansur_subjects_measure_their_targets_on_the_deformed_mesh(models, sex):
     model = models[sex]
     real = survey_keys(ansur2_survey(sex), weight=False)
     pick = np.random.default_rng(5).choice(len(real["body_height"]), SUBJECTS, replace=False)
-    targets = to_template({k: v[pick] for k, v in real.items()},
-                          model.measurer.as_dict(model.measurer.values), survey_means(sex))
-    f = fit(model, targets, best_effort=True)
+    t = template_targets({k: v[pick] for k, v in real.items()},
+                         model.measurer.as_dict(model.measurer.values), sex)
+    f = fit(model, t.requested, best_effort=True, predicted=t.predicted)
     assert f.converged.mean() >= REACH[sex]
     ok = np.nonzero(f.converged)[0]
     bodies = deform(model, f.params[ok], normals=False)
     measured = model.measurer.measure(bodies.positions, bodies.joints)
-    requested = [KEYS.index(k) for k in targets]
+    requested = [KEYS.index(k) for k in t.requested]
     err = np.abs(measured[:, requested] - f.target[ok][:, requested])
     assert err.max() <= ACCURACY_MM
-    held = [j for j in range(len(KEYS)) if j not in requested]        # knee girth, scye
-    assert np.abs(measured[:, held] - model.measurer.values[held]).max() <= ACCURACY_MM
+    # knee girth and scye, which ANSUR II has not, follow the template's proportions
+    derived = [KEYS.index(k) for k in t.predicted]
+    assert set(t.predicted) == {"knee_girth", "scye_length"}
+    assert np.abs(measured[:, derived] - f.target[ok][:, derived]).max() <= ACCURACY_MM
 
 
 @needs_ansur
@@ -195,11 +198,17 @@ def test_bad_targets_are_named(models):
 
 
 def test_contradictions_are_named_and_best_effort_answers_them(models):
+    """Requested keys that contradict one another are refused before fitting; a key not asked
+    for never is: the template's own waist height held under an inside leg of 1,000 mm makes a
+    body the fit cannot reach, and it says why, but the same inside leg with the other keys
+    the survey's prediction for it is reached."""
     model = models["female"]
-    with pytest.raises(FitError, match=r"inside_leg, waist_height \(the template's, not "
-                                       r"requested\).*crotch must lie below the waist") as e:
-        fit(model, {"inside_leg": 1000.0})
-    assert e.value.keys == ("inside_leg", "waist_height")
+    f = fit(model, {"inside_leg": 1000.0}, best_effort=True)
+    assert any("crotch must lie below the waist" in w for w in f.why[0].values())
+    t = template_targets({"inside_leg": 1000.0},
+                         model.measurer.as_dict(model.measurer.values), "female")
+    f = fit(model, t.requested, predicted=t.predicted)
+    assert f.converged[0] and abs(f.residual[0, KEYS.index("inside_leg")]) <= ACCURACY_MM
     with pytest.raises(FitError, match="inside_leg, waist_height"):
         fit(model, {"inside_leg": 900.0, "waist_height": 880.0})
     f = fit(model, {"inside_leg": 900.0, "waist_height": 880.0}, best_effort=True)
