@@ -343,10 +343,10 @@ def report(fitted: Fit, i: int, achieved: np.ndarray, model: BodyModel, body: Te
     meas = {}
     for j, k in enumerate(KEYS):
         t, a = float(fitted.target[i, j]), float(achieved[j])
-        src = "requested" if fitted.requested[j] else ("predicted" if k in predicted
-                                                       else "template")
+        src = "requested" if fitted.asked[i, j] else ("predicted" if k in predicted
+                                                      else "template")
         meas[k] = {"target": round(t, 3), "achieved": round(a, 3), "error": round(a - t, 3),
-                   "requested": bool(fitted.requested[j]), "source": src}
+                   "requested": bool(fitted.asked[i, j]), "source": src}
         if k in survey and np.isfinite(survey[k][i]):
             meas[k]["survey"] = round(float(survey[k][i]), 3)
         if k in low and np.isfinite(low[k][i]):
@@ -389,7 +389,7 @@ def _written(model: BodyModel, fitted: Fit, i: int, out: Path, completed: list,
     doc = report(fitted, i, achieved, model, body, completed, measured,
                  {"out": str(out), **extra})
     if not best_effort:
-        miss = [k for k in KEYS if fitted.requested[KEY_ID[k]]
+        miss = [k for k in KEYS if fitted.asked[i, KEY_ID[k]]
                 and not abs(doc["measurements"][k]["error"]) <= ACCURACY_MM]
         if miss:
             raise FitError(f"{out}: measured afresh on the written file, {', '.join(miss)} "

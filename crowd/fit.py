@@ -92,6 +92,7 @@ TOL_MM = 0.1         # the solver stops a body when every key is this close: a t
 # ACCURACY_MM (float32 proxies agree with float64 meshes within 0.1 um), which saves most bodies
 # the step from 0.1 to 0.01 mm
 MAX_STEP = 0.4      # largest change of any log multiplier in one step (a factor of 1.5)
+MIN_MM = 1e-3       # measurements are kept at or above this (mm) for their logs
 MAX_ITERATIONS = 40
 MEAN_NEWTON = 6      # Newton iterations for the targets' mean body (converges in 4-5)
 STALL = 0.02         # a body stops when |r| fell by less than this fraction ...
@@ -139,7 +140,7 @@ class Fit:
     target : (N, 21) float64 mm, the targets (where not requested, the predicted values or the
         template's).
     achieved : (N, 21) float64 mm measured on the fitted bodies, by the measurer's rules.
-    requested : (21,) bool, the keys the caller asked for.
+    asked : (N, 21) bool, the keys each body asked for (`requested`: any body's).
     converged : (N,) bool, every requested key within ACCURACY_MM (always true unless
         best_effort).
     iterations : solver iterations of the slowest body.
@@ -149,10 +150,15 @@ class Fit:
     params: np.ndarray
     target: np.ndarray
     achieved: np.ndarray
-    requested: np.ndarray
+    asked: np.ndarray
     converged: np.ndarray
     iterations: int
     why: list[dict[str, str]]
+
+    @property
+    def requested(self) -> np.ndarray:
+        """(21,) bool, the keys any body asked for."""
+        return self.asked.any(axis=0)
 
     @property
     def residual(self) -> np.ndarray:
@@ -164,7 +170,7 @@ class Fit:
         key off by more than ACCURACY_MM, why."""
         out = {k: {"target": float(self.target[i, j]), "achieved": float(self.achieved[i, j]),
                    "error": float(self.achieved[i, j] - self.target[i, j]),
-                   "requested": bool(self.requested[j])} for j, k in enumerate(KEYS)}
+                   "requested": bool(self.asked[i, j])} for j, k in enumerate(KEYS)}
         for k, why in self.why[i].items():
             out[k]["why"] = why
         return out
@@ -186,23 +192,24 @@ def full_targets(model: BodyModel, targets: Mapping[str, object], contradictions
                  predicted: Mapping[str, object] | None = None
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Validate `targets` {key: mm or (N,) mm} and complete them: with `predicted` {key: mm or
-    (N,) mm} where given (the keys not asked for, as the survey predicts them), else with the
-    template's values.
+    (N,) mm} where given (what the survey predicts for the keys not asked for), else with the
+    template's values. A target may be NaN for the bodies that do not ask for it, where
+    `predicted` has a value for them.
 
-    Returns target (N, 21) float64 and requested (21,) bool. FitError names unknown keys,
-    keys with NaN, infinite or non-positive values, keys whose arrays disagree in length, and
-    (with contradictions) requested keys that contradict one another.
+    Returns target (N, 21) float64 and asked (N, 21) bool (the keys each body asked for).
+    FitError names unknown keys, keys with NaN (unpredicted), infinite or non-positive values,
+    keys whose arrays disagree in length, and (with contradictions) requested keys that
+    contradict one another.
     """
     if not isinstance(targets, Mapping) or not targets:
         raise FitError("targets must be a non-empty mapping {key: mm}; keys: "
                        + ", ".join(KEYS))
-    unknown = [k for k in targets if k not in KEY_ID]
+    unknown = [k for k in {**(predicted or {}), **targets} if k not in KEY_ID]
     if unknown:
         raise FitError(f"unknown measurement key(s) {', '.join(map(repr, unknown))}; keys: "
                        + ", ".join(KEYS), unknown)
-    soft = {k: v for k, v in (predicted or {}).items() if k not in targets}
-    cols = {}
-    for k, v in {**soft, **targets}.items():
+
+    def column(k: str, v) -> np.ndarray:
         try:
             a = np.atleast_1d(np.asarray(v, dtype=np.float64))
         except (TypeError, ValueError):
@@ -211,25 +218,39 @@ def full_targets(model: BodyModel, targets: Mapping[str, object], contradictions
         if a.ndim != 1:
             raise FitError(f"{k}: target must be a number or a (N,) array, got shape "
                            f"{a.shape}", [k])
-        cols[k] = a
-    sizes = {a.shape[0] for a in cols.values()} - {1}
+        return a
+
+    asked_cols = {k: column(k, v) for k, v in targets.items()}
+    soft_cols = {k: column(k, v) for k, v in (predicted or {}).items()}
+    every = {**soft_cols, **asked_cols}
+    sizes = {a.shape[0] for a in [*asked_cols.values(), *soft_cols.values()]} - {1}
     if len(sizes) > 1:
         raise FitError("target arrays disagree in length: " + ", ".join(
-            f"{k} {a.shape[0]}" for k, a in cols.items()), list(cols))
+            f"{k} {a.shape[0]}" for k, a in every.items()), list(every))
     n = sizes.pop() if sizes else 1
-    bad = [k for k, a in cols.items() if not (np.isfinite(a) & (a > 0)).all()]
-    if bad:
-        detail = "; ".join(f"{k}: {_bodies(~(np.isfinite(cols[k]) & (cols[k] > 0)))}"
-                           for k in bad)
-        raise FitError(f"targets must be finite and > 0 mm: {detail}", bad)
+    asked_cols = {k: np.broadcast_to(a, (n,)) for k, a in asked_cols.items()}
+    soft_cols = {k: np.broadcast_to(a, (n,)) for k, a in soft_cols.items()}
     target = np.repeat(model.measurer.values[None].astype(np.float64), n, axis=0)
-    requested = np.zeros(len(KEYS), dtype=bool)
-    for k, a in cols.items():
+    asked = np.zeros((n, len(KEYS)), dtype=bool)
+    for k, a in soft_cols.items():
         target[:, KEY_ID[k]] = a
-        requested[KEY_ID[k]] = k in targets
+    for k, a in asked_cols.items():
+        asked[:, KEY_ID[k]] = ~np.isnan(a)
+        target[:, KEY_ID[k]] = np.where(np.isnan(a), target[:, KEY_ID[k]], a)
+    bad = {}
+    for k in every:
+        j = KEY_ID[k]
+        wrong = ~(np.isfinite(target[:, j]) & (target[:, j] > 0))
+        if k in asked_cols and k not in soft_cols:
+            wrong |= np.isnan(asked_cols[k])            # not asked for, and not predicted
+        if wrong.any():
+            bad[k] = wrong
+    if bad:
+        detail = "; ".join(f"{k}: {_bodies(w)}" for k, w in bad.items())
+        raise FitError(f"targets must be finite and > 0 mm: {detail}", list(bad))
     if contradictions:
-        _check_consistent(target, requested)
-    return target, requested
+        _check_consistent(target, asked)
+    return target, asked
 
 
 def _contradictions(target: np.ndarray) -> list[tuple[tuple[str, ...], np.ndarray, str]]:
@@ -262,11 +283,12 @@ def _contradictions(target: np.ndarray) -> list[tuple[tuple[str, ...], np.ndarra
     ]
 
 
-def _check_consistent(target: np.ndarray, requested: np.ndarray) -> None:
-    """FitError for the first contradiction (`_contradictions`) among requested keys alone:
-    one a key not asked for takes part in gives way to the fit's compromise instead."""
+def _check_consistent(target: np.ndarray, asked: np.ndarray) -> None:
+    """FitError for the first contradiction (`_contradictions`) among a body's requested keys
+    alone: one a key not asked for takes part in gives way to the fit's compromise instead."""
     for keys, bad, why in _contradictions(target):
-        if bad.any() and all(requested[KEY_ID[k]] for k in keys):
+        bad = bad & asked[:, [KEY_ID[k] for k in keys]].all(axis=1)
+        if bad.any():
             raise FitError(f"contradictory targets {', '.join(keys)} ({_bodies(bad)}): {why}",
                            list(keys))
 
@@ -340,7 +362,10 @@ def _measure(ev: _Proxies, x: np.ndarray, girth: str = "hull",
     p = np.ones((x.shape[0], len(PARAMS)))
     # exp(log(bound)) can round past the bound (exp(log(10)) > 10), which the body refuses.
     p[:, _COLUMN] = np.clip(np.exp(x), _BOUNDS[0], _BOUNDS[1])
-    return ev(p, girth, hulls)
+    m = ev(p, girth, hulls)
+    # A body no one could have (a waist below its crotch) can measure 0 (an empty crotch
+    # curve): kept at a micrometre, its log stays finite and the step there is refused.
+    return np.where(np.isfinite(m), np.maximum(m, MIN_MM), MIN_MM)
 
 
 def _jacobian(ev: _Proxies, x: np.ndarray, hulls: dict[int, np.ndarray] | None = None
@@ -602,12 +627,12 @@ def fit(template_or_model: Template | BodyModel, targets: Mapping[str, object],
     without best_effort for unreachable ones (naming the keys, bodies and residuals).
     """
     model = _model(template_or_model)
-    target, requested = full_targets(model, targets, contradictions=not best_effort,
-                                     predicted=predicted)
+    target, asked = full_targets(model, targets, contradictions=not best_effort,
+                                 predicted=predicted)
     need, reachable = _linear_reach(model, target)
     out = (need < _BOUNDS[0] * (1.0 - RANGE_SLACK)) | (need > _BOUNDS[1] * (1.0 + RANGE_SLACK))
-    if (out & requested).any() and not best_effort:
-        out_req = out & requested
+    if (out & asked).any() and not best_effort:
+        out_req = out & asked
         keys = [KEYS[j] for j in np.nonzero(out_req.any(axis=0))[0]]
         parts = []
         for k in keys:
@@ -622,12 +647,12 @@ def fit(template_or_model: Template | BodyModel, targets: Mapping[str, object],
     # the whole body along; the residuals are still against the targets asked for.
     aim = np.where(out.any(axis=1, keepdims=True), reachable, target)
     params, achieved, it = _solve(model, aim, tol, max_iterations,
-                                  _WEIGHT * np.where(requested, 1.0, SOFT_WEIGHT))
+                                  _WEIGHT * np.where(asked, 1.0, SOFT_WEIGHT))
     residual = achieved - target
     why = _reasons(target, params, residual, need, out)
-    converged = np.array([not any(requested[KEY_ID[k]] for k in w) for w in why])
+    converged = np.array([not any(asked[i, KEY_ID[k]] for k in w) for i, w in enumerate(why)])
     if not best_effort and not converged.all():
-        miss = (np.abs(residual) > ACCURACY_MM) & requested
+        miss = (np.abs(residual) > ACCURACY_MM) & asked
         parts = []
         for j in np.nonzero(miss.any(axis=0))[0]:
             rows = miss[:, j]
@@ -639,5 +664,5 @@ def fit(template_or_model: Template | BodyModel, targets: Mapping[str, object],
                        "best_effort / --best-effort for the nearest body):\n  "
                        + "\n  ".join(parts) + notes,
                        [KEYS[j] for j in np.nonzero(miss.any(axis=0))[0]])
-    return Fit(params=params, target=target, achieved=achieved, requested=requested,
+    return Fit(params=params, target=target, achieved=achieved, asked=asked,
                converged=converged, iterations=it, why=why)

@@ -684,7 +684,7 @@ Program = Girth | Band | Curve | Height | Distance | Sum
 # A band's rings this many away lend their edges where a body's plane leaves a ring's strip.
 NEIGHBOURS = (1, -1, 2, -2, 3, -3, 4, -4)
 # Slots per ring whose template points place it when a body's ring is looked for.
-PLACE_POINTS = 16
+PLACE_POINTS = 8
 # hull_hints' key of the ring a band's kept hull belongs to, less the band's program index.
 BAND_RING = -1000
 # Joints every body's frame is taken from: up from the feet to the head, left across the hips
@@ -1243,30 +1243,15 @@ class Measurer:
             else:
                 target = np.full(n, float(prog.at))
             plane = (ja + target * bone, bone / np.sqrt(length2))
-        # Each body is cut on the ring nearest its target, whose strip its plane crosses: the
-        # rings' places (the mean of their template points' values) rise along the band, so
-        # it is found by bisection, reading log2(R) rings a body, not all R.
-        cols = np.arange(n)
-
+        # Each body is cut on the ring nearest its target, whose strip its plane crosses; a
+        # ring's place on it is the mean value of PLACE_POINTS of its template points.
         flat = value.reshape(-1)
-
-        def place_of(ring: np.ndarray, bodies: np.ndarray) -> np.ndarray:
-            r = tab["pr"][ring].T
-            return ((1.0 - r) * np.take(flat, tab["pa"][ring].T * n + bodies, mode="clip")
-                    + r * np.take(flat, tab["pc"][ring].T * n + bodies, mode="clip")
-                    ).mean(axis=0)
-
-        def place(ring: np.ndarray) -> np.ndarray:
-            return place_of(ring, cols)
-
-        lo = np.zeros(n, dtype=np.int64)
-        hi = np.full(n, tab["pr"].shape[0] - 1)
-        while (hi - lo > 1).any():
-            mid = (lo + hi) // 2
-            right = place(mid) < target
-            lo, hi = np.where(right, mid, lo), np.where(right, hi, mid)
-        at_lo, at_hi = place(lo), place(hi)
-        near = np.where(np.abs(at_lo - target) <= np.abs(at_hi - target), lo, hi)
+        cols = np.arange(n)
+        r = tab["pr"][..., None]
+        pos = ((1.0 - r) * np.take(flat, tab["pa"][..., None] * n + cols, mode="clip")
+               + r * np.take(flat, tab["pc"][..., None] * n + cols, mode="clip")).mean(axis=1)
+        near = np.argmin(np.abs(pos - target), axis=0)                      # (n,)
+        last = pos.shape[0] - 1
         key = (id(prog.at), tuple(int(x) for x in prog.rings))
         if key not in b.values:   # the chest's girth and width share their cut
             b.values[key] = self._cut(tab, near, b, *plane)
@@ -1281,22 +1266,22 @@ class Measurer:
         # A target past either end of the band (a body beyond what the band was built for)
         # is extrapolated from the two end rings, each cut where it lies: its own strip
         # cannot reach that far, and the measurement must still lead a fit back.
-        last = tab["pr"].shape[0] - 1
-        gap = 0.5 * np.abs(at_hi - at_lo)
-        beyond = ((lo == 0) & (target < at_lo - gap)) | ((hi == last) & (target > at_hi + gap))
+        gap = 0.5 * np.abs(pos[1] - pos[0]), 0.5 * np.abs(pos[last] - pos[last - 1])
+        beyond = (((near == 0) & (target < pos[0] - gap[0]))
+                  | ((near == last) & (target > pos[last] + gap[1])))
         if beyond.any():
             sub = np.nonzero(beyond)[0]
-            end = np.where(lo[sub] == 0, 0, last)
+            end = np.where(near[sub] == 0, 0, last)
             side = np.where(end == 0, 1, last - 1)
             ends = []
             for ring in (end, side):
-                pos = place_of(ring, sub)
+                at = pos[ring, sub]
                 if prog.along is None:
-                    cut = (b.up[:, sub] * pos, b.up[:, sub])
+                    cut = (b.up[:, sub] * at, b.up[:, sub])
                 else:
-                    cut = (ja[:, sub] + pos * bone[:, sub], plane[1][:, sub])
+                    cut = (ja[:, sub] + at * bone[:, sub], plane[1][:, sub])
                 q, h = self._cut_some(tab, ring, sub, b, *cut)
-                ends.append((pos, self._value(q, h, b, girth, prog.measure, cols=sub)))
+                ends.append((at, self._value(q, h, b, girth, prog.measure, cols=sub)))
             (p0, v0), (p1, v1) = ends
             value[sub] = v0 + (target[sub] - p0) * (v1 - v0) / np.where(p1 != p0, p1 - p0, 1.0)
         return value
