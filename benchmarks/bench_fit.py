@@ -118,6 +118,8 @@ def _init(sexes: list[str]) -> None:
 def fresh_check(sex: str, params: np.ndarray, target: np.ndarray, asked: np.ndarray,
                 fit_values: np.ndarray, count: int, seed: int, label: str) -> None:
     """Write a random `count` of the fitted bodies and measure them afresh."""
+    if count <= 0:
+        return
     pick = np.random.default_rng(seed + 1).choice(params.shape[0], size=min(count,
                                                   params.shape[0]), replace=False)
     t0 = time.perf_counter()
@@ -185,8 +187,9 @@ def run(sex: str, bodies: int, fresh: int, seed: int, repeats: int) -> None:
 
 def against(commit: str, sexes: list[str], bodies: int, seed: int, repeats: int) -> None:
     """This benchmark's subjects fit timed at `commit`, by that commit's own bench_fit.py."""
-    with tempfile.TemporaryDirectory() as tmp:
-        tree = Path(tmp) / "tree"
+    # Beside this checkout, so that its ../shared is the same folder.
+    with tempfile.TemporaryDirectory(dir=ROOT.parent, prefix=".bench-") as tmp:
+        tree = Path(tmp)
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree),
                         commit], check=True, capture_output=True)
         try:

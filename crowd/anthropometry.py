@@ -529,6 +529,37 @@ def template_targets(given: dict[str, object], template: dict[str, float], sex: 
                    low=pred.low, high=pred.high, sex=sex)
 
 
+# A template's key is far outside the survey when it lies beyond this fraction past either
+# end of the survey's range (its smallest or largest subject).
+FAR_OUTSIDE = 0.2
+
+
+def survey_warnings(values: dict[str, float], sex: str,
+                    models: dict[str, CopulaModel] | None = None) -> list[str]:
+    """A line for each of a template's measurements {key: mm} far outside the survey of `sex`
+    (FAR_OUTSIDE past its range): the ANSUR II range for the keys it has (not the relative
+    keys, which measure a body otherwise), Table 2's (ANSUR 1988 women) for knee girth and
+    scye length. Such a template is no typical person, and fitting people to it stretches
+    what it has there far."""
+    model = (models or load_models())[sex]
+    rel = relative_keys()
+    out = []
+    for k, v in values.items():
+        if k in rel:
+            continue
+        if k in model.keys:
+            q = model.quantiles[model.keys.index(k)]
+            lo, hi, src = float(q[0]), float(q[-1]), f"ANSUR II {sex}"
+        elif k in TABLE2:
+            lo, hi, src = float(TABLE2[k][1]), float(TABLE2[k][2]), "ANSUR 1988 women (Table 2)"
+        else:
+            continue
+        if v < lo * (1 - FAR_OUTSIDE) or v > hi * (1 + FAR_OUTSIDE):
+            out.append(f"{k} {v:.0f} mm is far outside the survey's range ({src}: "
+                       f"{lo:.0f}-{hi:.0f} mm)")
+    return out
+
+
 def likelier_sex(values: dict[str, float], models: dict[str, CopulaModel] | None = None
                  ) -> str:
     """The sex whose survey makes a body of these measurements {key: mm} (survey terms) the

@@ -91,6 +91,7 @@ def cmd_measure(args: argparse.Namespace) -> int:
     import json
 
     from . import gltf_io
+    from .export import template_warnings
     from .landmarks import analyse
     from .rig import find_rig
 
@@ -98,9 +99,12 @@ def cmd_measure(args: argparse.Namespace) -> int:
     rig = find_rig(tpl, args.roles)
     m = analyse(tpl, rig)
     values = m.as_dict(m.values)
+    warnings = template_warnings(values)
+    for w in warnings:
+        print(f"crowd measure: warning: {w}", file=sys.stderr)
     if args.json:
         print(json.dumps({
-            "template": str(args.template), "units": "mm",
+            "template": str(args.template), "units": "mm", "warnings": warnings,
             "measurements": {k: round(v, 2) for k, v in values.items()},
             "landmarks": {lm.key: {"paper_id": lm.paper_id, "type": lm.kind,
                                    "ansur2": lm.ansur2, "table2_ansur": lm.table2,

@@ -36,6 +36,7 @@ from .anthropometry import (
     likelier_sex,
     read_people_csv,
     relative_keys,
+    survey_warnings,
     template_targets,
 )
 from .body import PARAMS, BodyModel, build_model, deform
@@ -306,6 +307,14 @@ def read_request(spec: str, sex: str | None = None) -> Request:
                    [path.stem])
 
 
+def template_warnings(values: dict[str, float]) -> list[str]:
+    """`survey_warnings` for a template's measurements, in the survey of the sex it is
+    likelier in."""
+    rel = relative_keys()
+    return survey_warnings(values, likelier_sex({k: v for k, v in values.items()
+                                                 if k not in rel}))
+
+
 def request_targets(model: BodyModel, request: Request) -> list:
     """The request completed for the template, person by person in one batch: requested
     {key: (N,) mm} and predicted {key: (N,) mm} in the template's terms, the survey terms of
@@ -358,7 +367,8 @@ def report(fitted: Fit, i: int, achieved: np.ndarray, model: BodyModel, body: Te
            "measurements": meas, "max_error_mm": round(max(err), 3) if err else 0.0,
            "converged": bool(fitted.converged[i]),
            "params": body.extras["params"], "leg_ratio": body.extras["leg_ratio"],
-           "notes": list(model.notes)}
+           "notes": list(model.notes) + template_warnings(
+               model.measurer.as_dict(model.measurer.values))}
     out.update(extra or {})
     return out
 

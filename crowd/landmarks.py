@@ -108,11 +108,12 @@ WAIST_FRACTION = 0.27
 HIP_FRACTION = 0.23
 # The bust point lies this fraction of the way from the omphalion up to the neck joint
 # (ANSUR II chest height, the neck joint at cervicale - 15 mm): 0.48 for women, 0.53 for men
-# (SD 0.04-0.05). The women's: the mannequins' arms meet their chests not far above it, and
-# their front profile, which a bust point would be searched on, rises to there on the male,
-# where the level would be where the arm's skin starts. The neck joint rather than the
-# shoulders: raising the arms to a T-pose lifts the shoulder joints 25 mm.
-CHEST_FRACTION = 0.48
+# (SD 0.04-0.05). Taken a little under the women's: the female mannequin's bust point is at
+# 0.45, and the male mannequin's arms meet its chest only 24 mm above 0.48 (its armpits are
+# lower than ANSUR II's axilla), so that at 0.48, 2 of 200 fitted men's chest slices took in
+# their arms and 2 more could not be cut round; at 0.45, none of the 200. The neck joint
+# rather than the shoulders: raising the arms to a T-pose lifts the shoulder joints 25 mm.
+CHEST_FRACTION = 0.45
 # Offsets as fractions of stature, so that a scaled body is sliced at scaled places:
 THIGH_BELOW_CROTCH = 0.018   # ANSUR's thigh girth is at the gluteal furrow (30 mm at 1.63 m)
 ANKLE_RANGE = (0.60, 0.90)   # fraction of knee -> ankle searched for the minimum (ankle girth)
@@ -182,7 +183,7 @@ LANDMARKS: tuple[Landmark, ...] = (
              "level at the back (into the gluteal cleft, which a tape would bridge: relative)",
              relative=True),
     Landmark("chest_girth", 11, "G", "chestcircumference", "34",
-             "horizontal girth at the bust point, estimated 48% of the way from the waist up to "
+             "horizontal girth at the bust point, estimated 45% of the way from the waist up to "
              "the neck joint, under the arms (ANSUR II's mean chest height: women 48%, men "
              "53%)"),
     Landmark("back_width", 12, "L", "biacromialbreadth", "11",

@@ -404,8 +404,10 @@ def test_threaded_chunks_measure_as_one(monkeypatch):
     monkeypatch.setattr(measure, "CHUNK_POINTS", 10 ** 9)
     alone = m.hull_hints(300)
     np.testing.assert_array_equal(threaded, m.measure_proxies(p, hulls=alone))
-    for k in hulls:
-        np.testing.assert_array_equal(hulls[k], alone[k])
+    # Both hold each body's hulls: which of a slice's repeated points (a slot whose edge the
+    # plane missed copies its neighbour's) is flagged depends on how bodies were grouped.
+    for h in (hulls, alone):
+        _assert_hints_hold_hulls(m, p[:8].astype(np.float64), {k: v[:8] for k, v in h.items()})
     start = m.hull_hints(300)
     assert any((h != start[k]).any() for k, h in hulls.items())  # hints were updated
 
@@ -738,3 +740,19 @@ def test_cli_measure_into_a_closed_pipe():
     finally:
         os.close(write)
     assert res.returncode == 0 and res.stderr == "", res.stderr
+
+
+def test_a_template_far_outside_the_survey_is_warned_about(capsys):
+    """CesiumMan's scye depth (neck joint to the top spine joint) is 64 mm, under half the
+    smallest of Table 2's women: `crowd measure` says so, naming the key and the survey's
+    range. The shipped mannequins, built to the survey's means, get no warning."""
+    path = _need(KHRONOS / "CesiumMan.glb")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")   # its weights are renormalised
+        assert main(["measure", str(path), "--json"]) == 0
+    out, err = capsys.readouterr()
+    doc = json.loads(out)
+    assert any(w.startswith("scye_length") and "142-235 mm" in w for w in doc["warnings"])
+    assert "warning: scye_length" in err
+    assert main(["measure", str(SCENES / "mannequin_male.glb"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["warnings"] == []
