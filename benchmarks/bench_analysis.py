@@ -6,8 +6,9 @@ Analysis is everything `crowd measure` does after loading: joint roles and frame
 (`crowd.rig.find_rig`), segmentation (`crowd.segmentation.segment`) and the 21 landmarks'
 slices and proxies (`crowd.landmarks.analyse`); goal < 2 s for a 20k-vertex template.
 Measuring is `Measurer.measure_proxies` on N deformed bodies (goal < 1 s for 10,000): each body
-is the template scaled by its own random factor per axis (0.85..1.15), and only the proxy
-vertices are built, as a fitting loop would, float32 as on the GPU path (float64 beside it).
+is the template scaled by its own random factor per axis (0.85..1.15), skeleton with it, and
+only the proxy rows (vertices, joints) are built, as a fitting loop would, float32 as on the
+GPU path (float64 beside it).
 Each figure is the best of --repeats runs. Prints a plain table; nothing is written.
 """
 
@@ -51,12 +52,14 @@ def bench(path: Path, bodies: int, repeats: int) -> None:
     t_lm, m = best_of(repeats, lambda: analyse(tpl, rig, seg))
     rng = np.random.default_rng(0)
     scale = rng.uniform(0.85, 1.15, (bodies, 1, 3)).astype(np.float32)
-    proxies = tpl.positions[m.vertices][None] * scale              # (N, U, 3) float32
+    rows = m.proxy_rows(tpl.positions, rig.positions.astype(np.float32))   # (1, U + A, 3)
+    proxies = rows * scale                        # (N, U + A, 3) float32, skeleton scaled too
     t32, out = best_of(repeats, lambda: m.measure_proxies(proxies))
     t64, _ = best_of(repeats, lambda: m.measure_proxies(proxies.astype(np.float64)))
     total = t_rig + t_seg + t_lm
     print(f"\n{tpl.name}: {tpl.num_vertices} vertices, {len(tpl.triangles)} triangles, "
-          f"{m.vertices.size} proxy vertices, {m.edge_r.size} slice points")
+          f"{m.vertices.size} proxy vertices, {m.edge_r.size} slice points in "
+          f"{len(m.rings)} slices")
     print(f"  load                     {t_load:7.3f} s")
     print(f"  rig                      {t_rig:7.3f} s")
     print(f"  segmentation             {t_seg:7.3f} s")

@@ -51,10 +51,14 @@ that definition is used, and `LANDMARKS` says so per landmark:
   would bridge the gluteal cleft (2-3 cm deep on the bodies here) the curve dips into it, and
   the curve is split at its lowest point, where ANSUR's crotch point need not lie.
 
-Three landmarks measure what ANSUR measured, but not as ANSUR did, by an amount a mesh cannot
-tell (`Landmark.relative`). The crotch curves: the cleft, and the split (the mannequins, built
-to the survey's means, read the posterior length 2.6-3.6 SD short, and the templates here
-split the curve 44-56% of the way back where ANSUR's means split it 55-57%). The chest width:
+Four landmarks measure what ANSUR measured, but not as ANSUR did, by an amount a mesh cannot
+tell (`Landmark.relative`). The chest girth: it is taken at the women's bust point (45% of the
+way from the waist to the neck joint, a little under ANSUR II women's 48%), below the men's
+(53%), where a man's chest is narrower (on the male mannequin 5% less girth), so that a
+typical man's targets there would give him a ridge of a chest. The crotch curves: the cleft,
+and the split (the mannequins, built to the survey's means, read the posterior length 2.6-3.6
+SD short, and the templates here split the curve 44-56% of the way back where ANSUR's means
+split it 55-57%). The chest width:
 the full breadth of the chest's section, where ANSUR's caliper, with the arms hanging, stops
 short of it (the survey's mean breadth, depth and girth fit no convex section: the girth is
 92-98% of the perimeter of their rectangle; the mannequins read 2.9-4.6 SD wide). Survey
@@ -185,7 +189,7 @@ LANDMARKS: tuple[Landmark, ...] = (
     Landmark("chest_girth", 11, "G", "chestcircumference", "34",
              "horizontal girth at the bust point, estimated 45% of the way from the waist up to "
              "the neck joint, under the arms (ANSUR II's mean chest height: women 48%, men "
-             "53%)"),
+             "53%: relative)", relative=True),
     Landmark("back_width", 12, "L", "biacromialbreadth", "11",
              "distance between the acromions, each taken 1.8% of stature (30 mm) outside its "
              "shoulder joint (ANSUR: biacromial breadth, as Table 2 ties it; Table 1: the "

@@ -132,7 +132,8 @@ def test_relative_keys_go_to_a_template_as_ratios_to_the_survey_mean():
     """The chest width: the survey's mean person gets the template's own value, others the
     same ratio to it; every other key passes through; and back again. The crotch curves alone,
     without the rise's heights, go the same way."""
-    assert relative_keys() == {"front_lower_torso", "back_lower_torso", "chest_width"}
+    assert relative_keys() == {"front_lower_torso", "back_lower_torso", "chest_girth",
+                               "chest_width"}
     means = survey_means("male")
     template = {k: 0.8 * v for k, v in means.items()}
     people = {k: np.array([v, 1.1 * v]) for k, v in means.items()

@@ -233,7 +233,7 @@ def test_a_written_avatar_measures_what_its_report_says(template_path, girths, l
     targets |= {k: base[k] * lengths for k in ("inside_leg", "body_height", "forearm_length",
                                                "upper_arm_length")}
     spec, out, report = tmp_path / "t.json", tmp_path / "a.glb", tmp_path / "r.json"
-    spec.write_text(json.dumps(targets))
+    spec.write_text(json.dumps({"terms": "template", **targets}))
     assert main(["fit", str(template_path), "--targets", str(spec), "--out", str(out),
                  "--report", str(report)]) == 0
     capsys.readouterr()
