@@ -98,7 +98,7 @@ from .measure import (
 )
 from .mesh import weld_map
 from .rig import Rig, find_rig
-from .segmentation import REGION_ID, Segmentation, segment
+from .segmentation import REGION_ID, Segmentation, segment, segment_cuts
 from .template import Template
 
 # ANSUR II's mean omphalion sits this fraction of the way from the hip joints up to the neck
@@ -672,6 +672,14 @@ def analyse(template: Template, rig: Rig | None = None,
     """
     rig = rig if rig is not None else find_rig(template)
     seg = segmentation if segmentation is not None else segment(template, rig)
+    cuts = segment_cuts(rig)
+    names = template.node_names
+    for name, count in seg.counts().items():
+        if not count:
+            between = " and ".join(repr(names[template.skin_joints[k]]) for k in cuts[name])
+            raise LandmarkError(template.name, f"segment {name}", "no vertex falls in it (cut "
+                                f"at joint{'s' if len(cuts[name]) > 1 else ''} {between}): "
+                                "the weights or the joint roles do not give it any skin")
     an = _Analysis(template, rig, seg)
     joint = {role: k for k, role in enumerate(JOINTS)}
     up = an.up

@@ -110,6 +110,16 @@ def _chains(rig: Rig) -> dict[str, list[tuple[str, int]]]:
     return out
 
 
+def segment_cuts(rig: Rig) -> dict[str, tuple[int, ...]]:
+    """Segment name -> the skin joints it is cut between: its own joint's cut, and the next
+    joint of its chain's (a chain's leaf segment, and the head, have only their own)."""
+    out = {}
+    for chain in _chains(rig).values():
+        for i, (name, k) in enumerate(chain):
+            out[name] = (k,) + ((chain[i + 1][1],) if i + 1 < len(chain) else ())
+    return out
+
+
 def chain_owners(rig: Rig, chain_joints: list[int]) -> np.ndarray:
     """(J,) int64 position in `chain_joints` of each skin joint's nearest ancestor-or-self in
     it (a finger's is its hand, a toe's its foot, a clavicle's the chest); joints with none

@@ -756,3 +756,22 @@ def test_a_template_far_outside_the_survey_is_warned_about(capsys):
     assert "warning: scye_length" in err
     assert main(["measure", str(SCENES / "mannequin_male.glb"), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["warnings"] == []
+
+
+def test_an_empty_segment_is_named_before_anything_is_sliced():
+    """A body whose right hand is pulled back up the forearm (every vertex past the wrist
+    joint's cut moved before it): the analysis stops at the empty segment, naming it and the
+    joint it is cut at, before any slice."""
+    t, _ = _analysed(SCENES / "mannequin_female.glb")
+    rig = find_rig(t)
+    wrist, elbow = (rig.positions[rig.roles[r]] for r in ("hand_r", "forearm_r"))
+    axis = (wrist - elbow) / np.linalg.norm(wrist - elbow)
+    p = t.positions.astype(np.float64).copy()
+    right = (p - rig.positions[rig.roles["pelvis"]]) @ rig.left < 0
+    past = right & ((p - wrist) @ axis > -0.01) & (np.linalg.norm(p - wrist, axis=1) < 0.3)
+    p[past] = wrist - 0.02 * axis
+    broken = dataclasses.replace(t, positions=p.astype(np.float32), name="handless")
+    hand = t.node_names[t.skin_joints[rig.roles["hand_r"]]]
+    with pytest.raises(LandmarkError, match=rf"handless: segment hand_r: no vertex falls in "
+                                            rf"it \(cut at joint '{hand}'\)"):
+        analyse(broken)
