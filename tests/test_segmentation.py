@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 import pytest
-from test_rig import CHANGES, load
+from rig_changes import CHANGES, load
 
 from crowd import gltf_io
 from crowd.animation import rest_pose
