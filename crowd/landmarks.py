@@ -76,6 +76,7 @@ out, as ANSUR reports them.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -97,6 +98,7 @@ from .measure import (
     plane_coordinates,
 )
 from .mesh import weld_map
+from .posture import Posture, canonical_posture
 from .rig import Rig, find_rig
 from .segmentation import REGION_ID, Segmentation, segment, segment_cuts
 from .template import Template
@@ -224,7 +226,7 @@ LANDMARKS: tuple[Landmark, ...] = (
 KEYS = tuple(lm.key for lm in LANDMARKS)
 # Joints the measurements read ('spine_top': the top spine joint, where the arms branch).
 JOINTS = ("head", "neck", "spine_top", "foot_l", "foot_r", "thigh_l", "thigh_r",
-          "upper_arm_l", "upper_arm_r", "calf_r", "forearm_r", "hand_r")
+          "upper_arm_l", "upper_arm_r", "calf_r", "forearm_l", "forearm_r", "hand_r")
 _TRUNK = ("torso", "leg_l", "leg_r")
 # The chest with the arms: a tape passes under them, where they hang apart from the chest,
 # whatever the segmentation gives the skin under the armpits.
@@ -647,8 +649,10 @@ def _search(an: _Analysis, key: str, regions, origin_at, normal, lo: float, hi: 
     return best
 
 
-def _measurer(an: _Analysis, template: Template, programs: list) -> Measurer:
-    """Freeze the proxies: edge points into the used vertices, the joints into skin joints."""
+def _measurer(an: _Analysis, template: Template, rig: Rig, posture: Posture, programs: list
+              ) -> Measurer:
+    """Freeze the proxies: edge points into the used vertices, the joints into skin joints;
+    the template's own values measured on its bind pose, re-posed as every body is."""
     px = an.proxies
     ij = np.concatenate(px.ij)
     vertices, inv = np.unique(ij.ravel(), return_inverse=True)
@@ -657,8 +661,9 @@ def _measurer(an: _Analysis, template: Template, programs: list) -> Measurer:
     m = Measurer(template=an.name, num_vertices=int(an.p.shape[0]),
                  num_joints=int(template.num_joints), landmarks=LANDMARKS,
                  programs=tuple(programs), vertices=vertices, joints=joints, joint_names=JOINTS,
-                 edge_ij=inv.reshape(-1, 2), edge_r=np.concatenate(px.r), rings=tuple(px.rings))
-    m.values = m.measure(template.positions.astype(np.float64), an.rig.positions)
+                 edge_ij=inv.reshape(-1, 2), edge_r=np.concatenate(px.r), rings=tuple(px.rings),
+                 posture=posture.on_rows(vertices, joints))
+    m.values = m.measure(template.positions.astype(np.float64), rig.positions)
     return m
 
 
@@ -680,7 +685,10 @@ def analyse(template: Template, rig: Rig | None = None,
             raise LandmarkError(template.name, f"segment {name}", "no vertex falls in it (cut "
                                 f"at joint{'s' if len(cuts[name]) > 1 else ''} {between}): "
                                 "the weights or the joint roles do not give it any skin")
-    an = _Analysis(template, rig, seg)
+    posture = canonical_posture(template, rig)
+    posed, posed_joints = posture.apply(template.positions, rig.positions)
+    an = _Analysis(dataclasses.replace(template, positions=posed),
+                   dataclasses.replace(rig, positions=posed_joints), seg)
     joint = {role: k for k, role in enumerate(JOINTS)}
     up = an.up
     prog: dict[str, object] = {}
@@ -828,4 +836,4 @@ def analyse(template: Template, rig: Rig | None = None,
                                     prog["body_height"]), weights=(1.0, ACROMION_ABOVE_SHOULDER))
     prog["forearm_length"] = Distance(joint["forearm_r"], joint["hand_r"])
     prog["scye_length"] = Height(at_joint("neck"), at_joint("spine_top"))
-    return _measurer(an, template, [prog[k] for k in KEYS])
+    return _measurer(an, template, rig, posture, [prog[k] for k in KEYS])

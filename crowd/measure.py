@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import CrowdError
+from .posture import FRAME_ROLES, SIDES, arm_angle, body_axes, turn
 
 MM_PER_M = 1000.0  # templates are in metres (glTF), measurements in millimetres (ANSUR)
 GIRTH_MODES = ("hull", "polygon")
@@ -760,11 +761,8 @@ class _Body:
         self.pts = m._points(self.xs)
         self.joints = xs[:, u:]
         j = {name: self.joints[:, k] for k, name in enumerate(m.joint_names)}
-        up = j["head"] - 0.5 * (j["foot_l"] + j["foot_r"])
-        up /= np.sqrt((up * up).sum(axis=0))
-        lat = j["thigh_l"] - j["thigh_r"] + j["upper_arm_l"] - j["upper_arm_r"]
-        lat -= (lat * up).sum(axis=0) * up
-        self.up, self.left = up, lat / np.sqrt((lat * lat).sum(axis=0))
+        up, self.left, _ = body_axes(j)
+        self.up = up
         self.height = np.einsum("dpn,dn->pn", self.pts, up)
         self.vertex_height = np.einsum("dun,dn->un", self.xs, up)
         self.joint_height = np.einsum("dan,dn->an", self.joints, up)
@@ -803,6 +801,10 @@ class Measurer:
         (1 - r) v_i + r v_j of its edge (i, j).
     rings : the slice loops that Girth and Band programs measure.
     values : (21,) float64 the template's own measurements, mm.
+    posture : the canonical posture bodies are measured in (`crowd.posture`): per side
+        (SIDES order) the rows its upper arm moves (K,) and their weights (K,). Every body's
+        rows are re-posed into it, by a turn found from its own joints, before anything is
+        measured. Empty: measured as bound.
     """
 
     template: str
@@ -817,6 +819,7 @@ class Measurer:
     edge_r: np.ndarray
     rings: tuple[Ring, ...]
     values: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    posture: tuple = ()
     _tables: dict = field(default_factory=dict, repr=False, compare=False)
     _direct: np.ndarray = field(init=False, repr=False, compare=False)
     _slot: np.ndarray = field(init=False, repr=False, compare=False)
@@ -835,6 +838,15 @@ class Measurer:
         points = [p for prog in self.programs for p in _program_points(prog, self.rings)]
         points += [r.points for r in self.rings]
         joints = [j for prog in self.programs for j in _program_joints(prog)]
+        for rows, w in self.posture:
+            if rows.size and (rows.min() < 0 or rows.max() >= self.rows) \
+                    or w.shape != rows.shape:
+                raise MeasureError(f"{self.template}: posture rows must index [0, "
+                                   f"{self.rows}), with one weight each")
+        if self.posture and (len(self.posture) != len(SIDES) or not set(FRAME_ROLES)
+                             <= set(self.joint_names)):
+            raise MeasureError(f"{self.template}: a posture needs one entry per side and the "
+                               f"joints {', '.join(FRAME_ROLES)}")
         for name, idx, size in (("edge_ij", self.edge_ij, u),
                                 ("program points", np.concatenate(points or [np.zeros(0, int)]),
                                  e),
@@ -933,7 +945,7 @@ class Measurer:
         cut where the body's own rules place them (a point may repeat: a slot whose edges
         the plane missed copies its neighbour's). positions (V, 3), joints (J, 3)."""
         rows = self.proxy_rows(positions, joints)
-        b = _Body(self, np.ascontiguousarray(np.transpose(rows, (2, 1, 0))))
+        b = _Body(self, self._posed(np.ascontiguousarray(np.transpose(rows, (2, 1, 0)))))
         for prog in self.programs:
             self._run(prog, b, "hull", {})
         return {self.keys[k]: p[:, :, 0].T for k, p in b.slices.items()}
@@ -1027,7 +1039,7 @@ class Measurer:
             # Each chunk writes its own rows of `out` and of the hints, nothing shared.
             hi = min(lo + step, n)
             out[lo:hi] = self._measure_chunk(
-                chunk_of(lo, hi), girth,
+                self._posed(chunk_of(lo, hi)), girth,
                 {} if hulls is None else {k: h[lo:hi] for k, h in hulls.items()})
 
         starts = range(0, n, step)
@@ -1041,6 +1053,20 @@ class Measurer:
         return out
 
     # -- evaluation on one chunk, coordinate- and point-major (3, ..., n) --------------------
+
+    def _posed(self, xs: np.ndarray) -> np.ndarray:
+        """(3, U + A, n) bind-pose rows, a chunk's own -> re-posed in place into the canonical
+        posture (`crowd.posture`), each body by the turn its own joints give."""
+        if not self.posture:
+            return xs
+        u = self.vertices.shape[0]
+        at = {r: xs[:, u + self.joint(r)].copy() for r in FRAME_ROLES}      # (3, n)
+        up, left, front = body_axes(at)
+        for side, (rows, w) in zip(SIDES, self.posture, strict=True):
+            angle = arm_angle(up, left, at[f"upper_arm_{side}"], at[f"forearm_{side}"])
+            xs[:, rows] = turn(np.take(xs, rows, axis=1), at[f"upper_arm_{side}"][:, None],
+                               w.astype(xs.dtype)[:, None], front[:, None], angle[None])
+        return xs
 
     def _points(self, xs: np.ndarray) -> np.ndarray:
         """(3, U, n) proxy vertices -> (3, D, n) the proxy points levels and curves read

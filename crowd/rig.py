@@ -22,12 +22,18 @@ Detection, in order:
 4. **Limb chains** are followed through the child that reaches furthest (so twist bones and
    other short side branches are skipped) and stop at a joint where two or more child chains
    branch (fingers, toes). Trailing end joints that no vertex follows (`*_End` sites) are
-   dropped. Upper arm and forearm, or thigh and calf, are the two consecutive bones of
-   greatest total length; the joint before the upper arm is the clavicle, the joint after the
-   foot the toe.
-5. **Head**: the last joint of the neck chain (which stops where face bones branch, before a
-   bone that turns back down such as a jaw, and without end joints no vertex follows); the
-   joint before it is the neck, any before that extend the spine.
+   dropped. A bone split in series into two or more joints (MPFB's `upperarm01`,
+   `upperarm02`; Rigify's `thigh.L`, `thigh.L.001`) is one segment, taken by its first joint:
+   consecutive joints are one segment when their names suggest the same role, if the names
+   so grouped name upper arm, forearm and hand (thigh, calf, foot) once each and in order;
+   otherwise when the bones either side of the later one run within SPLIT_DEG, and upper arm
+   and forearm, or thigh and calf, are the two consecutive segments of greatest total length.
+   The segment before the upper arm is the clavicle, the one after the foot the toe.
+5. **Neck and head**: the head is the last joint of the neck chain (which stops where face
+   bones branch, before a bone that turns back down such as a jaw, and without end joints no
+   vertex follows); the neck is the chain's first joint, right above the chest where the arms
+   branch, and any joints between it and the head are the neck's own (a neck of two or three
+   joints).
 6. **Orientation**: up = feet -> head; the left-right axis from the hip and shoulder pairs;
    front = the side the feet extend to (their vertices lie mostly ahead of the ankles). Left is
    up x front, i.e. +X for a body that stands along +Y facing +Z (glTF convention).
@@ -56,6 +62,9 @@ from .template import Template
 
 LONG_REACH = 0.15  # fraction of the skeleton's size a limb subtree must reach (fingers do not)
 PARALLEL_DEG = 10.0  # degrees; a bone closer than this to the front uses up as its reference
+# degrees; an unnamed joint whose bones on either side run closer than this splits one bone
+# (a knee or an elbow bound straight bends by more than this in every rig seen here)
+SPLIT_DEG = 2.5
 SIDES = ("l", "r")
 ARM_ROLES = ("clavicle", "upper_arm", "forearm", "hand")
 LEG_ROLES = ("thigh", "calf", "foot", "toe")
@@ -299,26 +308,51 @@ def _follow(sk: _Skeleton, start: int) -> list[int]:
     return chain
 
 
+def _runs(sk: _Skeleton, chain: list[int], by_name: bool) -> list[list[int]]:
+    """The chain's joints grouped into segments, a joint continuing its predecessor's segment
+    when (by_name) both names suggest the same role (`upperarm01`, `upperarm02`; Rigify's
+    `upper_arm.L`, `upper_arm.L.001`), or (by geometry) when the bones on either side of it
+    run within SPLIT_DEG of each other (a joint split off along the bone)."""
+    hints = [name_hint(sk.names[j])[0] for j in chain]
+    runs = [[chain[0]]]
+    for i in range(1, len(chain)):
+        if by_name:
+            same = hints[i] is not None and hints[i] == hints[i - 1]
+        else:
+            a = _unit(sk.positions[chain[i]] - sk.positions[chain[i - 1]])
+            b = _unit(sk.positions[chain[min(i + 1, len(chain) - 1)]] - sk.positions[chain[i]])
+            same = i + 1 < len(chain) and bool(a @ b > np.cos(np.radians(SPLIT_DEG)))
+        if same:
+            runs[-1].append(chain[i])
+        else:
+            runs.append([chain[i]])
+    return runs
+
+
 def _split_limb(sk: _Skeleton, chain: list[int], arm: bool) -> dict[str, int] | str:
     """Roles along a limb chain (see the module docstring, step 4): role -> joint, or why the
-    chain is not a limb. Names decide when they name the three main joints once each, in
-    order; otherwise the two longest consecutive bones do."""
+    chain is not a limb. The chain's segments (`_runs`) take the roles, each by its first
+    joint. Names decide when, grouped by name, they name the three main segments once each,
+    in order; otherwise the segments are grouped by geometry and the two longest consecutive
+    ones decide."""
     first, second, end = ("upper_arm", "forearm", "hand") if arm else ("thigh", "calf", "foot")
-    if len(chain) < 3:
-        return (f"the chain from joint {_label(sk, chain[0])} has {len(chain)} joint(s); a "
-                f"limb needs a {first}, a {second} and a {end}")
-    hints = [name_hint(sk.names[j])[0] for j in chain]
+    heads = [r[0] for r in _runs(sk, chain, by_name=True)]
+    hints = [name_hint(sk.names[j])[0] for j in heads]
     named = [hints.index(r) if hints.count(r) == 1 else -1 for r in (first, second, end)]
     if min(named) >= 0 and named[1] == named[0] + 1 and named[2] == named[1] + 1:
         i = named[0]
     else:
-        bone = np.linalg.norm(np.diff(sk.positions[chain], axis=0), axis=1)
+        heads = [r[0] for r in _runs(sk, chain, by_name=False)]
+        if len(heads) < 3:
+            return (f"the chain from joint {_label(sk, chain[0])} has {len(heads)} "
+                    f"segment(s); a limb needs a {first}, a {second} and a {end}")
+        bone = np.linalg.norm(np.diff(sk.positions[heads], axis=0), axis=1)
         i = int(np.argmax(bone[:-1] + bone[1:]))
-    out = {first: chain[i], second: chain[i + 1], end: chain[i + 2]}
+    out = {first: heads[i], second: heads[i + 1], end: heads[i + 2]}
     if arm and i >= 1:
-        out["clavicle"] = chain[i - 1]
-    if not arm and i + 3 < len(chain):
-        out["toe"] = chain[i + 3]
+        out["clavicle"] = heads[i - 1]
+    if not arm and i + 3 < len(heads):
+        out["toe"] = heads[i + 3]
     return out
 
 
@@ -409,8 +443,7 @@ def _detect(sk: _Skeleton) -> _Body:
             missing["neck"] = (f"the head {_label(sk, chain[0])} sits directly on the chest "
                                f"{_label(sk, chest)}")
         else:
-            neck, head = chain[h - 1], chain[h]
-            spine += chain[:h - 1]
+            neck, head = chain[0], chain[h]
     arms = []
     for c in _pair(sk, chest, arm_cands, spine_dir, lowest=False):
         got = _split_limb(sk, _follow(sk, c), arm=True)

@@ -1,6 +1,9 @@
 """Ways to change a rig without changing the body, for the tests of roles, segments and
-measurements: the whole character moved or turned, joint frames re-oriented, Mixamo names, end
-sites, twist bones. Each returns a new Template whose bind pose still reproduces the mesh.
+measurements: the whole character moved or turned, joint frames re-oriented (at random, or as
+Blender's bone-roll frames), Mixamo names, end sites, twist bones as side branches, limb bones
+split in series (MPFB's `upperarm01.L`, `upperarm02.L`), a neck of three joints, the pelvis
+joint moved off the body, and the body re-bound in T-pose. Each returns a new Template whose
+bind pose still reproduces its mesh (for the T-pose, the mesh skinned into it).
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ import numpy as np
 
 from crowd import gltf_io
 from crowd.animation import rest_pose
-from crowd.skinning import global_matrices, local_matrices
+from crowd.skinning import global_matrices, linear_blend_skin, local_matrices
 from crowd.template import Template
 from crowd.transforms import decompose_trs, quat_from_axis_angle, quat_to_matrix
 
@@ -28,7 +31,6 @@ MIXAMO = {
                                                                           ("r", "Right"))
        for f in ("thumb", "index", "middle", "ring", "pinky") for i in (1, 2, 3)},
 }
-
 
 
 # --- ways to change a model without changing the body --------------------------------------
@@ -164,5 +166,177 @@ CHANGES = {
     "all_at_once": lambda t: rigid(random_frames(mixamo(end_sites(t)), seed=3), tilted(),
                                    (0.4, -2, 5)),
 }
+# Changes that move no skin but add joints along a chain or move the pelvis joint: the roles
+# keep the body's joints, not necessarily their indices.
+SERIES = {
+    "split_limbs": lambda t: split_limbs(t),
+    "neck_joints": lambda t: neck_joints(t),
+    "root_behind": lambda t: root_behind(t),
+    "blender_frames": lambda t: blender_frames(t),
+    "split_unnamed": lambda t: nameless(split_limbs(t)),
+    "all_at_once": lambda t: rigid(blender_frames(root_behind(neck_joints(split_limbs(t)))),
+                                   tilted(), (0.4, -2, 5)),
+}
 MOTION = {"z_up": rot_x(90.0), "turned_and_moved": rot_y(37.0), "tilted": tilted(),
           "all_at_once": tilted()}
+
+
+def _world(tpl: Template) -> np.ndarray:
+    return global_matrices(local_matrices(rest_pose(tpl)), tpl.node_parents)[0]
+
+
+def _with_world(tpl: Template, world: np.ndarray, **changes) -> Template:
+    """`tpl` with node rest transforms and inverse binds that put its nodes at `world`."""
+    parents = changes.get("node_parents", tpl.node_parents)
+    local = world.copy()
+    for m, p in enumerate(parents):
+        if p >= 0:
+            local[m] = np.linalg.inv(world[p]) @ world[m]
+    t, q, sc = decompose_trs(local)
+    skin = changes.get("skin_joints", tpl.skin_joints)
+    return dataclasses.replace(
+        tpl, node_translations=t.astype(np.float32), node_rotations=q.astype(np.float32),
+        node_scales=sc.astype(np.float32),
+        inverse_bind=np.linalg.inv(world[skin]).astype(np.float32), **changes)
+
+
+def insert_joint(tpl: Template, parent: str, child: str, name: str, fraction: float,
+                 blend: float = 0.15) -> Template:
+    """A new skin joint in series between joint `parent` and its child `child`, `fraction` of
+    the way along the bone, in the parent's frame: the child hangs from it, and the parent's
+    weight on the vertices past it moves over, blended over `blend` of the bone on either
+    side where a vertex has a free influence (a hard split where it has none)."""
+    names = tpl.joint_names()
+    a, b = names.index(parent), names.index(child)
+    pa, pb = int(tpl.skin_joints[a]), int(tpl.skin_joints[b])
+    world = _world(tpl)
+    new = world[pa].copy()
+    ends = world[[pa, pb], :3, 3]
+    new[:3, 3] = ends[0] + fraction * (ends[1] - ends[0])
+    n = pa + 1  # right after its parent, so that parents still come first
+    shift = np.arange(tpl.num_nodes)
+    shift[shift >= n] += 1
+    parents = np.where(tpl.node_parents >= 0, shift[tpl.node_parents], -1)
+    parents = np.insert(parents, n, pa)
+    parents[shift[pb]] = n
+    clips = [dataclasses.replace(c, channels=[dataclasses.replace(ch, node=int(shift[ch.node]))
+                                              for ch in c.channels]) for c in tpl.clips]
+    along = (tpl.positions - ends[0]) @ (ends[1] - ends[0]) / np.sum((ends[1] - ends[0]) ** 2)
+    share = np.clip((along - fraction + blend) / (2 * blend), 0.0, 1.0)
+    share = share * share * (3 - 2 * share)
+    joints, weights = tpl.joints.copy(), tpl.weights.copy()
+    j_new = tpl.num_joints
+    for v in np.nonzero((joints == a).any(axis=1) & (share > 0))[0]:
+        slot = int(np.nonzero(joints[v] == a)[0][0])
+        free = np.nonzero(weights[v] == 0)[0]
+        free = free[free != slot]
+        if share[v] >= 1 or not free.size:
+            if share[v] >= 0.5:
+                joints[v, slot] = j_new
+            continue
+        w = weights[v, slot]
+        joints[v, free[0]], weights[v, free[0]] = j_new, w * share[v]
+        weights[v, slot] = w * (1 - share[v])
+    return _with_world(
+        tpl, np.insert(world, n, new, axis=0), node_parents=parents.astype(np.int32),
+        node_names=tpl.node_names[:n] + [name] + tpl.node_names[n:],
+        skin_joints=np.append(shift[tpl.skin_joints], n).astype(np.int32),
+        joints=joints, weights=weights, clips=clips)
+
+
+MPFB_LIMBS = (("upperarm", "lowerarm", "upperarm"), ("lowerarm", "hand", "lowerarm"),
+              ("thigh", "calf", "upperleg"), ("calf", "foot", "lowerleg"))
+
+
+def split_limbs(tpl: Template) -> Template:
+    """Every long limb bone split in two in series, as MPFB's default rig has them: `thigh_l`
+    becomes `upperleg01.L` and `upperleg02.L`, sharing its weights."""
+    for bone, nxt, mpfb in MPFB_LIMBS:
+        for s in "lr":
+            tpl = insert_joint(tpl, f"{bone}_{s}", f"{nxt}_{s}", f"{mpfb}02.{s.upper()}", 0.45)
+    rename = {f"{bone}_{s}": f"{mpfb}01.{s.upper()}" for bone, _, mpfb in MPFB_LIMBS
+              for s in "lr"}
+    return renamed(tpl, rename)
+
+
+def nameless(tpl: Template) -> Template:
+    """Every joint named `Bone.001`, `Bone.002`, ... (names that suggest no role)."""
+    return dataclasses.replace(tpl, node_names=[f"Bone.{i:03d}" for i in range(tpl.num_nodes)])
+
+
+def neck_joints(tpl: Template) -> Template:
+    """The neck bone split into three joints in series (`neck01` .. `neck03`)."""
+    tpl = insert_joint(tpl, "neck_01", "head", "neck02", 1 / 3)
+    tpl = insert_joint(tpl, "neck02", "head", "neck03", 0.5)
+    return renamed(tpl, {"neck_01": "neck01"})
+
+
+def root_behind(tpl: Template, back: float = 0.06) -> Template:
+    """The pelvis joint (where the legs and the spine branch) moved `back` metres behind the
+    body, so that its bone to the spine leans forward; its children stay where they were."""
+    world = _world(tpl)
+    m = tpl.node_names.index("pelvis")
+    world[m, :3, 3] -= back * np.array([0.0, 0.0, 1.0])  # the MakeHuman bodies face +Z
+    return _with_world(tpl, world)
+
+
+def blender_frames(tpl: Template, seed: int = 1) -> Template:
+    """Every joint's frame as Blender exports a bone's: +Y along the bone towards the child
+    that reaches furthest (a leaf continues its parent), turned about it by a random roll."""
+    rng = np.random.default_rng(seed)
+    world = _world(tpl)
+    pos = world[:, :3, 3]
+    kids: dict[int, list[int]] = {}
+    for m, p in enumerate(tpl.node_parents):
+        kids.setdefault(int(p), []).append(m)
+    new = world.copy()
+    for m in range(tpl.num_nodes):
+        c = kids.get(m)
+        if c:
+            y = pos[max(c, key=lambda k: np.linalg.norm(pos[k] - pos[m]))] - pos[m]
+        else:
+            p = tpl.node_parents[m]
+            y = pos[m] - pos[p] if p >= 0 else np.array([0.0, 1.0, 0.0])
+        y = y / np.linalg.norm(y)
+        helper = np.array([0.0, 0.0, 1.0]) if abs(y[2]) < 0.9 else np.array([1.0, 0, 0])
+        x = np.cross(y, helper)
+        x /= np.linalg.norm(x)
+        frame = np.stack([x, y, np.cross(x, y)], axis=1)
+        roll = quat_to_matrix(quat_from_axis_angle(y, rng.uniform(-np.pi, np.pi)))
+        new[m, :3, :3] = roll @ frame
+    return _with_world(tpl, new)
+
+
+def t_pose(tpl: Template) -> Template:
+    """The body re-bound in T-pose (`arms_at` 0 degrees)."""
+    return arms_at(tpl, 0.0)
+
+
+def arms_at(tpl: Template, below: float) -> Template:
+    """The body re-bound with its arms `below` degrees under the horizontal: each upper arm
+    (MakeHuman names) turned about the body's front axis at the shoulder joint until its bone
+    is there, the mesh skinned into that posture by linear blend skinning, and the result
+    made the bind pose."""
+    world = _world(tpl)
+    names = tpl.node_names
+    kids = [[] for _ in names]
+    for m, p in enumerate(tpl.node_parents):
+        if p >= 0:
+            kids[p].append(m)
+    for s in "lr":
+        u, f = names.index(f"upperarm_{s}"), names.index(f"lowerarm_{s}")
+        q = world[u, :3, 3].copy()
+        d = world[f, :3, 3] - q
+        angle = (np.arctan2(-d[1], abs(d[0])) - np.radians(below)) * np.sign(d[0])  # about +Z
+        turn = np.eye(4)
+        turn[:3, :3] = quat_to_matrix(quat_from_axis_angle(np.array([0.0, 0.0, 1.0]), angle))
+        turn[:3, 3] = q - turn[:3, :3] @ q
+        stack = [u]
+        while stack:
+            m = stack.pop()
+            world[m] = turn @ world[m]
+            stack += kids[m]
+    palette = world[None, tpl.skin_joints] @ tpl.inverse_bind.astype(np.float64)
+    pos, nrm = linear_blend_skin(tpl.positions, tpl.normals, tpl.joints, tpl.weights, palette)
+    return _with_world(tpl, world, positions=pos[0].astype(np.float32),
+                       normals=nrm[0].astype(np.float32))

@@ -17,9 +17,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rig_changes import SERIES, t_pose
 from scipy.spatial import ConvexHull
 
-from crowd import gltf_io, landmarks, measure
+from crowd import gltf_io, landmarks, measure, posture
 from crowd.anthropometry import ansur2_survey, survey_keys
 from crowd.cli import main
 from crowd.landmarks import (
@@ -39,6 +40,7 @@ from crowd.measure import (
     loop_girth,
     plane_coordinates,
 )
+from crowd.posture import canonical_posture
 from crowd.rig import find_rig
 from crowd.template import Template
 from crowd.transforms import quat_from_axis_angle, quat_to_matrix
@@ -206,16 +208,20 @@ def _jittered_proxies(t, m, n: int, seed: int) -> np.ndarray:
 def _girth_slices(m, body: np.ndarray) -> dict[str, np.ndarray]:
     """The slice points (K, 3) each girth of one body's proxy rows (U + A, 3) is taped on."""
     u = m.vertices.size
-    positions = np.zeros((m.num_vertices, 3))
+    positions = np.zeros((m.num_vertices, 3), dtype=body.dtype)  # posed in the body's precision
     positions[m.vertices] = body[:u]
-    joints = np.zeros((m.num_joints, 3))
+    joints = np.zeros((m.num_joints, 3), dtype=body.dtype)
     joints[m.joints] = body[u:]
     return {k: v for k, v in m.slices(positions, joints).items() if k.endswith("girth")}
 
 
 def _assert_hints_hold_hulls(m, bodies: np.ndarray, hulls: dict[int, np.ndarray]) -> None:
-    """Each body's hint holds its ring girths' hull vertices (the perimeter scipy gives)."""
+    """Each body's hint holds its ring girths' hull vertices: the perimeter scipy gives,
+    within the hull's own tolerance (HULL_ULPS of the slice's size in the body's precision,
+    which a point that barely bulges past a chord may cost: in float32, 3 µm)."""
     rings = {p.ring: m.keys[k] for k, p in enumerate(m.programs) if isinstance(p, Girth)}
+    ulps = 1e-12 if bodies.dtype == np.float64 else float(measure.HULL_ULPS
+                                                         * np.finfo(np.float32).eps)
     for body, n in zip(bodies, range(len(bodies)), strict=True):
         slices = _girth_slices(m, body)
         for r, h in hulls.items():
@@ -225,7 +231,7 @@ def _assert_hints_hold_hulls(m, bodies: np.ndarray, hulls: dict[int, np.ndarray]
             x, y = plane_coordinates(q.T[:, :, None])
             flat = np.stack([x[:, 0], y[:, 0]], -1)
             assert _scipy_perimeter(flat[h[n]]) == pytest.approx(_scipy_perimeter(flat),
-                                                                 rel=1e-12)
+                                                                 rel=ulps)
 
 
 def test_per_body_hulls_change_nothing_but_time(makehuman_female):
@@ -407,7 +413,7 @@ def test_threaded_chunks_measure_as_one(monkeypatch):
     # Both hold each body's hulls: which of a slice's repeated points (a slot whose edge the
     # plane missed copies its neighbour's) is flagged depends on how bodies were grouped.
     for h in (hulls, alone):
-        _assert_hints_hold_hulls(m, p[:8].astype(np.float64), {k: v[:8] for k, v in h.items()})
+        _assert_hints_hold_hulls(m, p[:8], {k: v[:8] for k, v in h.items()})
     start = m.hull_hints(300)
     assert any((h != start[k]).any() for k, h in hulls.items())  # hints were updated
 
@@ -605,8 +611,12 @@ def _trimesh_girth(t: Template, origin: np.ndarray, normal: np.ndarray) -> float
 
 
 def test_mannequin_girths_match_trimesh():
+    """Our slices against trimesh's of the mesh in the posture it is measured in."""
     t, m = _analysed(SCENES / "mannequin_female.glb")
     slices = m.slices(t.positions.astype(np.float64), _joints(t))
+    rig = find_rig(t)
+    posed = canonical_posture(t, rig).apply(t.positions, rig.positions)[0]
+    t = dataclasses.replace(t, positions=posed)
     for k, lm in enumerate(m.landmarks):
         if lm.kind != "G":
             continue
@@ -641,6 +651,61 @@ def test_a_and_t_pose_bindings_measure_alike(sex):
     moved = [(k, f"{100 * r:+.2f}%") for k, r in zip(KEYS, same, strict=True)
              if abs(r) >= 0.01 and k not in ("upper_arm_length", "back_width")]
     assert not moved, f"mannequin_{sex}_tpose's surface is not the A-pose body's: {moved}"
+
+
+# --- any humanoid rig -----------------------------------------------------------------------
+
+@pytest.mark.parametrize("change", list(SERIES))
+@pytest.mark.parametrize("sex", ["female", "male"])
+def test_a_changed_rig_measures_as_the_original(sex, change):
+    """The MakeHuman bodies with their rigs changed as users' rigs differ (tests/rig_changes.py:
+    limb bones split in series sharing their weights, named as MPFB names them or not named at
+    all; a neck of three joints; the pelvis joint 6 cm behind the body; Blender bone-roll
+    frames; all at once, turned and moved): all 21 measurements within 0.5% of the original
+    rig's."""
+    base, m0 = _analysed(MAKEHUMAN / f"makehuman_{sex}.glb")
+    changed = SERIES[change](base)
+    m = analyse(changed)
+    rel = m.values / m0.values - 1
+    bad = [(k, f"{100 * r:+.3f}%") for k, r in zip(KEYS, rel, strict=True) if abs(r) >= 0.005]
+    assert not bad, bad
+
+
+@pytest.mark.parametrize("sex", ["female", "male"])
+def test_a_body_bound_in_t_pose_measures_as_in_a_pose(sex):
+    """The MakeHuman body re-bound in T-pose by our own skinning (the arms raised from 47-49
+    degrees to level): every measurement within 1% of the A-pose binding's. Both are measured
+    in the canonical posture; measured as bound, the male's chest breadth read 9% broader."""
+    base, m0 = _analysed(MAKEHUMAN / f"makehuman_{sex}.glb")
+    tee = t_pose(base)
+    rig = find_rig(tee)
+    bone = rig.positions[rig.roles["forearm_l"]] - rig.positions[rig.roles["upper_arm_l"]]
+    assert abs(bone[1]) < 1e-6 * np.linalg.norm(bone)             # level (the body is Y-up)
+    rel = analyse(tee, rig).values / m0.values - 1
+    bad = [(k, f"{100 * r:+.2f}%") for k, r in zip(KEYS, rel, strict=True) if abs(r) >= 0.01]
+    assert not bad, bad
+
+
+def test_the_canonical_posture_lowers_the_arms_to_its_angle():
+    """Posture.apply turns each upper arm to ARM_DEG under the horizontal about the body's
+    front, moves nothing its arms do not carry, and the measurer re-poses its proxy rows
+    exactly as the whole mesh is re-posed (the two implementations of one formula)."""
+    t, m = _analysed(SCENES / "mannequin_male_tpose.glb")
+    rig = find_rig(t)
+    pose = canonical_posture(t, rig)
+    p, j = pose.apply(t.positions, rig.positions)
+    for s in "lr":
+        bone = j[rig.roles[f"forearm_{s}"]] - j[rig.roles[f"upper_arm_{s}"]]
+        under = np.degrees(np.arcsin(-(bone @ rig.up) / np.linalg.norm(bone)))
+        assert under == pytest.approx(posture.ARM_DEG, abs=0.05)  # the measurer's frame
+    still = pose.weight.sum(axis=0) == 0
+    np.testing.assert_array_equal(p[still], t.positions[still].astype(np.float64))
+    assert np.abs(p - t.positions).max() > 0.3                       # hands came down 30+ cm
+    rows = m.proxy_rows(t.positions.astype(np.float64), rig.positions)
+    xs = np.ascontiguousarray(rows.transpose(2, 1, 0))
+    posed = m._posed(xs)[:, :, 0].T
+    np.testing.assert_allclose(posed[:m.vertices.size], p[m.vertices], atol=1e-12)
+    np.testing.assert_allclose(posed[m.vertices.size:], j[m.joints], atol=1e-12)
 
 
 def _ansur_ranges(sex: str) -> dict[str, tuple[float, float]]:

@@ -13,7 +13,7 @@ import json
 import numpy as np
 import pygltflib
 import pytest
-from rig_changes import CHANGES, MIXAMO, MOTION, load, mixamo, renamed
+from rig_changes import CHANGES, MIXAMO, MOTION, SERIES, load, mixamo, renamed
 
 from crowd import gltf_io
 from crowd.errors import CrowdError
@@ -120,6 +120,26 @@ def test_roles_and_frames_survive_a_changed_rig(models_dir, change):
     for j in rig0.roles.values():
         np.testing.assert_allclose(rig1.to_local(j, changed.positions),
                                    rig0.to_local(j, base.positions), atol=5e-5)
+
+
+@pytest.mark.parametrize("change", list(SERIES))
+def test_joints_added_along_a_chain_keep_the_roles_where_they_were(models_dir, change):
+    """Limb bones split in series (named as MPFB does, or not named), a neck of three joints,
+    the pelvis joint off the body, Blender frames: every role sits where it did (the first
+    joint of a split bone, the neck's lowest joint), the body axes are the original's."""
+    base = load(models_dir, "makehuman/makehuman_male.glb")
+    changed = SERIES[change](base)
+    rig0, rig1 = find_rig(base), find_rig(changed)
+    assert set(rig1.roles) == set(rig0.roles)
+    rot = MOTION.get(change, np.eye(3))
+    shift = changed.positions[0] - base.positions[0] @ rot.T
+    for role, j in rig0.roles.items():
+        if role == "pelvis" and change in ("root_behind", "all_at_once"):
+            continue  # the one joint that moved
+        np.testing.assert_allclose(rig1.positions[rig1.roles[role]],
+                                   rig0.positions[j] @ rot.T + shift, atol=1e-5, err_msg=role)
+    for a0, a1 in ((rig0.up, rig1.up), (rig0.front, rig1.front)):
+        np.testing.assert_allclose(a1, rot @ a0, atol=1e-5)
 
 
 def test_mirrored_names_lose_to_geometry_and_are_noted(models_dir):
