@@ -14,9 +14,11 @@ vertices from those still free, in this order:
 2. **arms**: beyond the plane through the shoulder (in the T posture) tilted ARM_CUT_DEG from
    the arm towards the head (the paper's 45° turn about the upper arm), among the vertices that
    mostly follow the arm.
-3. **legs**: below the pelvis joint (x < 0 in the pelvis LCS, whose +X points up the spine)
-   among the vertices that mostly follow the legs; left or right by the side of the pelvis
-   joint they lie on (the paper's split in the pelvis LCS).
+3. **legs**: below the plane through the hip joints normal to the body's up, among the
+   vertices that mostly follow the legs; left or right by the side of the mid-hips they lie
+   on. (The paper splits in the pelvis joint's LCS, but a rig's pelvis joint need not sit
+   between the hips: a root 6 cm behind the body, whose bone to the spine leans forward,
+   tilted that plane into the buttocks.)
 4. **torso**: the rest.
 
 Then the smaller segments of each region along its chain (thigh, calf, foot; upper arm,
@@ -140,9 +142,12 @@ def _beyond_cut(rig: Rig, parent: int, k: int, points: np.ndarray) -> np.ndarray
     The cut goes through joint k. Where the two bones are in line it is the plane x = |bone|
     of the parent's LCS (the paper's filter); where they meet at an angle, both bones' own
     planes would leave a wedge unclaimed on one side and claimed twice on the other, so the cut
-    is the plane halfway between them (a mitre) and the neighbours share one boundary.
+    is the plane halfway between them (a mitre) and the neighbours share one boundary. The
+    pelvis's bone counts as the body's up: its joint may lie off the body (a root behind the
+    hips), and its bone to the spine then leans by anything.
     """
-    normal = rig.lcs[parent][0, :3] + rig.lcs[k][0, :3]  # sum of the two unit +X axes
+    below = rig.up if parent == rig.roles["pelvis"] else rig.lcs[parent][0, :3]
+    normal = below + rig.lcs[k][0, :3]  # sum of the two unit axes
     return (points - rig.positions[k]) @ normal >= 0.0
 
 
@@ -255,10 +260,10 @@ def segment(template: Template, rig: Rig | None = None) -> Segmentation:
         region[arm] = REGION_ID[f"arm_{s}"]
         free &= ~arm
 
-    pelvis = rig.roles["pelvis"]
-    legs = (free & (x_in(pelvis) < 0)
+    hips = 0.5 * (rig.positions[rig.roles["thigh_l"]] + rig.positions[rig.roles["thigh_r"]])
+    legs = (free & ((t_pose - hips) @ rig.up < 0)
             & (limb_weight["leg_l"] + limb_weight["leg_r"] >= MAJOR_WEIGHT))
-    left = (t_pose - rig.positions[pelvis]) @ rig.left > 0
+    left = (t_pose - hips) @ rig.left > 0
     region[legs & left] = REGION_ID["leg_l"]
     region[legs & ~left] = REGION_ID["leg_r"]
 

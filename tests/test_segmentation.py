@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 import pytest
-from rig_changes import CHANGES, load
+from rig_changes import CHANGES, SERIES, load
 
 from crowd import gltf_io
 from crowd.animation import rest_pose
@@ -178,6 +178,16 @@ def test_moved_reframed_or_renamed_template_gets_the_same_segments(models_dir, c
     base = load(models_dir, "makehuman/makehuman_female.glb")
     # Vertices exactly on a cut plane may fall either way under float32 rounding.
     assert agreement(segment(base), segment(CHANGES[change](base))) >= 0.999
+
+
+@pytest.mark.parametrize("change", list(SERIES))
+@pytest.mark.parametrize("sex", ["female", "male"])
+def test_joints_along_a_chain_or_a_pelvis_off_the_body_change_no_segment(models_dir, sex,
+                                                                          change):
+    """Split limb bones, a three-joint neck, Blender frames, and the pelvis joint 6 cm behind
+    the body (the legs are cut at the hip joints' level, the pelvis's bone counts as up)."""
+    base = load(models_dir, f"makehuman/makehuman_{sex}.glb")
+    assert agreement(segment(base), segment(SERIES[change](base))) >= 0.999
 
 
 def test_welded_copies_share_a_segment(models_dir):
