@@ -6,8 +6,8 @@ deforms just the template vertices the measurer reads (`Measurer.vertices`) and 
 the adapted skeleton, in closed form (`crowd.body.joint_basis`), never a whole mesh; but it
 measures them with the measurer's rules evaluated on each body (`crowd.measure`), so what it
 reaches is what a fresh analysis of the written avatar finds. Keys left out of the targets
-are held at the template's own values, so asking for a waist changes the waist and nothing
-else a tape would notice.
+are aimed at `predicted` (the survey's prediction given the targets, softly: they give way to
+the requested keys) or, without one, held at the template's own values.
 
 The solver replaces the paper's one-multiplier-at-a-time binary search (which cannot account
 for landmarks that move one another: a longer thigh moves the hip and thigh slices, a deeper

@@ -1,7 +1,9 @@
 """The 21 body measurements of the paper's Table 1, found on a template once (§3.5.1).
 
-`analyse(template)` slices the bind-pose mesh with planes placed from the rig (`crowd.rig`) and
-restricted to the body regions of the segmentation (`crowd.segmentation`), and returns a
+`analyse(template)` slices the mesh, re-posed from its bind pose into the canonical posture
+(`crowd.posture`: upper arms 50 degrees under the horizontal, whatever posture it is bound
+in), with planes placed from the rig (`crowd.rig`) and restricted to the body regions of the
+segmentation (`crowd.segmentation`), and returns a
 `crowd.measure.Measurer`: the rules that placed each slice, and the template's slices round
 each place a rule can move to on another body (a band), as edge proxies (v_i, v_j, r). It
 measures any deformed copy of the template, vectorised over thousands of bodies, by

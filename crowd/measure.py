@@ -5,7 +5,8 @@ point as the paper does (eq. 5): the cut edge (v_i, v_j) and where on it the pla
 as the fraction r of the edge from v_i (the paper's ratio |v_i - x| / |x - v_j| is r / (1 - r)).
 Unlike the paper's frozen proxies, a body is measured by the same rules that placed the
 template's slices, evaluated on the body itself: `Measurer.measure(positions, joints)` takes
-its vertices and the joints of its skeleton, and
+its bind-pose vertices and the joints of its skeleton, re-poses them into the canonical
+posture (`crowd.posture`, by the turn its own arms need), and
 
 - sets its levels and planes from its own joints, soles, crown and crotch (`Level`, `Plane`):
   the waist 27% of the way from the hip joints to the neck joint, the thigh 1.8% of stature
