@@ -3,8 +3,9 @@
     .venv/bin/python benchmarks/bench_analysis.py [TEMPLATE.glb ...] [--bodies 10000]
 
 Analysis is everything `crowd measure` does after loading: joint roles and frames
-(`crowd.rig.find_rig`), segmentation (`crowd.segmentation.segment`) and the 21 landmarks'
-slices and proxies (`crowd.landmarks.analyse`); goal < 2 s for a 20k-vertex template.
+(`crowd.analysis.rig.find_rig`), segmentation (`crowd.analysis.segmentation.segment`) and the 21
+landmarks' slices and proxies (`crowd.analysis.landmarks.analyse`); goal < 2 s for a 20k-vertex
+template.
 Measuring is `Measurer.measure_proxies` on N deformed bodies (goal < 1 s for 10,000): each body
 is the template scaled by its own random factor per axis (0.85..1.15), skeleton with it, and
 only the proxy rows (vertices, joints) are built, as a fitting loop would, float32 as on the
@@ -23,10 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from crowd import gltf_io
-from crowd.landmarks import analyse
-from crowd.rig import find_rig
-from crowd.segmentation import segment
+from crowd.analysis.landmarks import analyse
+from crowd.analysis.rig import find_rig
+from crowd.analysis.segmentation import segment
+from crowd.exchange import gltf_io
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = [ROOT / "scenes" / "mannequin_female.glb",

@@ -14,10 +14,10 @@ import argparse
 import json
 from pathlib import Path
 
-from crowd import gltf_io
-from crowd.bench import run_bench
-from crowd.io_util import atomic_write_text
-from crowd.resources import default_template_path
+from crowd.app.bench import run_bench
+from crowd.exchange import gltf_io
+from crowd.exchange.io_util import atomic_write_text
+from crowd.exchange.resources import default_template_path
 
 
 def main() -> None:

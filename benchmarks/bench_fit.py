@@ -1,4 +1,4 @@
-"""Fitting 1,000 bodies (crowd.fit), timed, and the written avatars measured afresh.
+"""Fitting 1,000 bodies (crowd.sizing.fit), timed, and the written avatars measured afresh.
 
 Two sets per sex, each fitted on that sex's mannequin with best_effort:
 
@@ -15,8 +15,8 @@ Two sets per sex, each fitted on that sex's mannequin with best_effort:
 For each set: the fit time (the best of --repeats fits of the same bodies; the template's
 analysis, done once, timed apart), how many bodies reached every requested key within 1 mm
 by the fit's own measurement, and, for a random --fresh of them, the avatar written as
-`crowd fit` writes it, read back and analysed afresh (`crowd.landmarks.analyse`, which knows
-nothing of the fit): how many are within 1 mm of every requested key, and how far the fresh
+`crowd fit` writes it, read back and analysed afresh (`crowd.analysis.landmarks.analyse`, which
+knows nothing of the fit): how many are within 1 mm of every requested key, and how far the fresh
 measurement is from the fit's. --against COMMIT times this file's subjects fit at another
 commit of the repository in the same run (a git worktree in a temporary folder).
 
@@ -38,8 +38,10 @@ from pathlib import Path
 
 import numpy as np
 
-from crowd import gltf_io
-from crowd.anthropometry import (
+from crowd.analysis.landmarks import KEYS, analyse
+from crowd.exchange import gltf_io
+from crowd.exchange.resources import default_template_path
+from crowd.sizing.anthropometry import (
     ansur2_survey,
     load_models,
     survey_keys,
@@ -47,11 +49,9 @@ from crowd.anthropometry import (
     template_targets,
     to_template,
 )
-from crowd.body import build_model
-from crowd.export import avatar
-from crowd.fit import ACCURACY_MM, fit, template_jacobian
-from crowd.landmarks import KEYS, analyse
-from crowd.resources import default_template_path
+from crowd.sizing.body import build_model
+from crowd.sizing.export import avatar
+from crowd.sizing.fit import ACCURACY_MM, fit, template_jacobian
 
 ROOT = Path(__file__).resolve().parents[1]
 PARTIAL_KEYS = (3, 6)   # keys per partial request, inclusive

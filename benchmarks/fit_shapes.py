@@ -21,15 +21,15 @@ from pathlib import Path
 import numpy as np
 from bench_fit import targets_for
 
-from crowd import gltf_io
-from crowd.anthropometry import ansur2_survey, survey_keys
-from crowd.body import PARAMS, build_model
-from crowd.export import avatar
-from crowd.fit import fit
-from crowd.landmarks import KEYS
-from crowd.png import write_png
-from crowd.render import render_frame
-from crowd.resources import default_template_path
+from crowd.analysis.landmarks import KEYS
+from crowd.app.render import render_frame
+from crowd.exchange import gltf_io
+from crowd.exchange.png import write_png
+from crowd.exchange.resources import default_template_path
+from crowd.sizing.anthropometry import ansur2_survey, survey_keys
+from crowd.sizing.body import PARAMS, build_model
+from crowd.sizing.export import avatar
+from crowd.sizing.fit import fit
 
 PANEL = (300, 520)  # pixels per view
 

@@ -6,8 +6,8 @@
 Draws, front and side, on one scale: the template; the body fitted with every key not asked
 for held at the template's own value (what `crowd fit` did before: the height goes where the
 other keys leave room, into the neck and head); and the body fitted with those keys predicted
-from ANSUR II for a woman that tall (`crowd.anthropometry.template_targets`), which `crowd fit`
-does now. Prints each body's length multipliers and their spread (largest over smallest).
+from ANSUR II for a woman that tall (`crowd.sizing.anthropometry.template_targets`), which `crowd
+fit` does now. Prints each body's length multipliers and their spread (largest over smallest).
 """
 
 from __future__ import annotations
@@ -17,15 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
-from crowd import gltf_io
-from crowd.anthropometry import template_targets
-from crowd.body import PARAMS, build_model
-from crowd.camera import Camera
-from crowd.export import avatar
-from crowd.fit import fit
+from crowd.exchange import gltf_io
+from crowd.exchange.png import write_png
+from crowd.exchange.resources import default_template_path
 from crowd.gpu.offscreen import render_meshes
-from crowd.png import write_png
-from crowd.resources import default_template_path
+from crowd.sizing.anthropometry import template_targets
+from crowd.sizing.body import PARAMS, build_model
+from crowd.sizing.export import avatar
+from crowd.sizing.fit import fit
+from crowd.view.camera import Camera
 
 PANEL = (300, 560)  # pixels per view
 

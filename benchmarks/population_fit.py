@@ -21,8 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from crowd import gltf_io
-from crowd.anthropometry import (
+from crowd.analysis.landmarks import KEYS
+from crowd.exchange import gltf_io
+from crowd.exchange.resources import default_template_path
+from crowd.sizing.anthropometry import (
     EXTRA_COLUMNS,
     Population,
     from_template,
@@ -32,10 +34,8 @@ from crowd.anthropometry import (
     survey_means,
     to_template,
 )
-from crowd.body import build_model, deform
-from crowd.fit import fit
-from crowd.landmarks import KEYS
-from crowd.resources import default_template_path
+from crowd.sizing.body import build_model, deform
+from crowd.sizing.fit import fit
 
 CHUNK = 50  # bodies deformed at once
 

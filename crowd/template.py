@@ -2,7 +2,7 @@
 
 A Template holds the bind-pose mesh, its skin (joints, inverse bind matrices, up to four
 influences per vertex), the node hierarchy that drives the joints, and every animation clip.
-It is what the glTF loader produces (`crowd.gltf_io.load`), what the mannequin generator
+It is what the glTF loader produces (`crowd.exchange.gltf_io.load`), what the mannequin generator
 builds, and what every later stage (skinning, analysis, deformation, the GPU pipeline) reads.
 
 Conventions (see DESIGN.md): metres, +Y up, the character faces +Z. Matrices use column

@@ -9,8 +9,8 @@ from pathlib import Path
 import glfw
 import numpy as np
 
-from crowd.demo import Window
-from crowd.png import read_png
+from crowd.app.demo import Window
+from crowd.exchange.png import read_png
 
 scene = Path(sys.argv[1])
 tmp_path = Path.cwd()

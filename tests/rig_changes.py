@@ -13,9 +13,9 @@ import warnings
 
 import numpy as np
 
-from crowd import gltf_io
-from crowd.animation import rest_pose
-from crowd.skinning import global_matrices, linear_blend_skin, local_matrices
+from crowd.exchange import gltf_io
+from crowd.motion.animation import rest_pose
+from crowd.motion.skinning import global_matrices, linear_blend_skin, local_matrices
 from crowd.template import Template
 from crowd.transforms import decompose_trs, quat_from_axis_angle, quat_to_matrix
 

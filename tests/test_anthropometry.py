@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import SHARED
-from crowd.anthropometry import (
+from crowd.sizing.anthropometry import (
     STATS_PATH,
     SURVEY_FILES,
     TABLE2,
@@ -110,7 +110,7 @@ def test_percentiles_follow_the_quantiles():
 def test_cli_sample_writes_csv_and_plot(tmp_path):
     pytest.importorskip("matplotlib", reason="--plot needs matplotlib (the plot extra)")
     out, plot = tmp_path / "people.csv", tmp_path / "dist.png"
-    res = subprocess.run([sys.executable, "-m", "crowd.cli", "sample", "--count", "300",
+    res = subprocess.run([sys.executable, "-m", "crowd.app.cli", "sample", "--count", "300",
                           "--sex", "mixed", "--seed", "4", "--out", str(out), "--plot",
                           str(plot)], capture_output=True, text=True, check=True)
     assert f"wrote {out}" in res.stdout
@@ -207,7 +207,7 @@ def test_the_likelier_sex_of_typical_bodies():
 
 def test_a_people_csv_reads_back_and_bad_ones_are_named(tmp_path):
     pop = sample_population(4, "mixed", seed=1)
-    from crowd.anthropometry import write_csv
+    from crowd.sizing.anthropometry import write_csv
 
     path = write_csv(tmp_path / "p.csv", pop)
     ids, sex, cols = read_people_csv(path)

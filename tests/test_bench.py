@@ -9,7 +9,7 @@ FIELDS = {"instances", "frame_ms", "pose_ms", "skin_ms", "draw_ms", "skin_verts_
 
 
 def test_bench_json_report():
-    res = subprocess.run([sys.executable, "-m", "crowd.cli", "bench", "--instances", "2,3",
+    res = subprocess.run([sys.executable, "-m", "crowd.app.cli", "bench", "--instances", "2,3",
                           "--frames", "1", "--size", "64x48", "--json"],
                          capture_output=True, text=True, check=True, timeout=300)
     report = json.loads(res.stdout)

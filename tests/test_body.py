@@ -1,13 +1,17 @@
-"""The size deformation (crowd.body): layout and shapes, the template as the identity, the two
-evaluation paths against each other, bone lengths and girth multipliers doing what they say,
+"""The size deformation (crowd.sizing.body): layout and shapes, the template as the identity, the
+two evaluation paths against each other, bone lengths and girth multipliers doing what they say,
 the adapted skeleton reproducing the deformed body, and seams staying welded."""
 
 import numpy as np
 import pytest
 
-from crowd import gltf_io
-from crowd.animation import rest_pose
-from crowd.body import (
+from crowd.analysis.landmarks import KEYS
+from crowd.exchange import gltf_io
+from crowd.exchange.resources import default_template_path
+from crowd.mesh import weld_map
+from crowd.motion.animation import rest_pose
+from crowd.motion.skinning import global_matrices, joint_palette, linear_blend_skin, local_matrices
+from crowd.sizing.body import (
     CROTCH_CLIMB,
     DIRECT_BELOW,
     LENGTH_CHAINS,
@@ -20,10 +24,6 @@ from crowd.body import (
     displacement,
     joint_basis,
 )
-from crowd.landmarks import KEYS
-from crowd.mesh import weld_map
-from crowd.resources import default_template_path
-from crowd.skinning import global_matrices, joint_palette, linear_blend_skin, local_matrices
 from crowd.template import Template
 
 POS_TOL = 1e-7  # metres: 0.1 um, float64 arithmetic on the same numbers by two routes

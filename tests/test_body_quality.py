@@ -17,11 +17,11 @@ import pytest
 from scipy import sparse
 
 from conftest import SHARED
-from crowd import gltf_io
-from crowd.anthropometry import ansur2_survey, survey_keys, survey_means, to_template
-from crowd.body import build_model, deform
-from crowd.fit import fit
-from crowd.resources import default_template_path
+from crowd.exchange import gltf_io
+from crowd.exchange.resources import default_template_path
+from crowd.sizing.anthropometry import ansur2_survey, survey_keys, survey_means, to_template
+from crowd.sizing.body import build_model, deform
+from crowd.sizing.fit import fit
 
 BODIES = 500              # per sex
 CHUNK = 100

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from conftest import MODELS, MODELS_MISSING
-from crowd import gltf_io
-from crowd.crowdscene import build_groups
-from crowd.png import read_png
-from crowd.scene import load_scene
+from crowd.exchange import gltf_io
+from crowd.exchange.png import read_png
+from crowd.scene.files import load_scene
+from crowd.scene.people import build_groups
 from helpers import makehuman_scene
 
 pytestmark = pytest.mark.skipif(not MODELS.is_dir(), reason=MODELS_MISSING)
@@ -45,7 +45,7 @@ def test_groups_follow_the_seed(tmp_path, templates):
 def test_cli_renders_a_scene(tmp_path):
     (tmp_path / "s.toml").write_text(SCENE)
     out = tmp_path / "crowd.png"
-    res = subprocess.run([sys.executable, "-m", "crowd.cli", "render", "--scene",
+    res = subprocess.run([sys.executable, "-m", "crowd.app.cli", "render", "--scene",
                           str(tmp_path / "s.toml"), "--size", "320x180", "--out", str(out)],
                          capture_output=True, text=True, check=True)
     assert f"wrote {out}" in res.stdout and "people in view" in res.stdout

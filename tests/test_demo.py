@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from conftest import MODELS, MODELS_MISSING
-from crowd.png import read_png
+from crowd.exchange.png import read_png
 from helpers import makehuman_scene
 
 pytestmark = pytest.mark.skipif(not MODELS.is_dir(), reason=MODELS_MISSING)
@@ -58,7 +58,7 @@ def demo(args, display, cwd):
         env.pop("DISPLAY", None)
     else:
         env["DISPLAY"] = display
-    return subprocess.run([sys.executable, "-m", "crowd.cli", "demo", *args], env=env, cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "crowd.app.cli", "demo", *args], env=env, cwd=cwd,
                           capture_output=True, text=True, timeout=300)
 
 
@@ -105,10 +105,10 @@ def test_keys_through_glfw_callbacks(scene, xvfb, tmp_path):
 def test_click_reports_measurements_and_percentiles():
     """A click on a person (here: the pixel where its root joint projects) names it and lists
     its fitted measurements with their survey percentiles; a click on the sky names nobody."""
-    from crowd.demo import CrowdView
+    from crowd.app.demo import CrowdView
+    from crowd.exchange.resources import scenes_dir
     from crowd.gpu import context
-    from crowd.picking import describe_pick
-    from crowd.resources import scenes_dir
+    from crowd.view.picking import describe_pick
 
     view = CrowdView(context.headless(), scenes_dir() / "small.toml", instances=1, seed=None,
                      size=(320, 240), log=lambda *a: None)

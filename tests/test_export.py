@@ -1,4 +1,4 @@
-"""Avatar export (crowd.export, `crowd fit`): the rigged .glb and its report, the ANSUR II
+"""Avatar export (crowd.sizing.export, `crowd fit`): the rigged .glb and its report, the ANSUR II
 shortcut, never overwriting the template, nothing written on failure, the Khronos validator,
 and root motion that keeps the stance foot planted on longer legs."""
 
@@ -12,13 +12,14 @@ import numpy as np
 import pytest
 
 from conftest import SHARED
-from crowd import anthropometry, gltf_io
-from crowd.body import PARAM_ID, PARAMS, build_model
-from crowd.cli import main
-from crowd.export import avatar, stance_slide
-from crowd.landmarks import KEYS
-from crowd.resources import default_template_path
-from crowd.skinning import pose_template
+from crowd.analysis.landmarks import KEYS
+from crowd.app.cli import main
+from crowd.exchange import gltf_io
+from crowd.exchange.resources import default_template_path
+from crowd.motion.skinning import pose_template
+from crowd.sizing import anthropometry
+from crowd.sizing.body import PARAM_ID, PARAMS, build_model
+from crowd.sizing.export import avatar, stance_slide
 
 ROOT = Path(__file__).resolve().parents[1]
 NODE_MODULES = ROOT / ".venv" / "node" / "node_modules"

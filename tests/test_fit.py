@@ -1,4 +1,4 @@
-"""Fitting bodies to measurements (crowd.fit): real ANSUR II subjects to within 1 mm on the
+"""Fitting bodies to measurements (crowd.sizing.fit): real ANSUR II subjects to within 1 mm on the
 mesh measured afresh, subsets of keys holding the others, every key movable, the solver
 vectorised, bad and contradictory targets named, best effort."""
 
@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 
 from conftest import SHARED
-from crowd import gltf_io
-from crowd.anthropometry import (
+from crowd.analysis.landmarks import KEYS
+from crowd.exchange import gltf_io
+from crowd.exchange.resources import default_template_path
+from crowd.sizing.anthropometry import (
     ansur2_subject,
     ansur2_survey,
     survey_keys,
@@ -17,8 +19,8 @@ from crowd.anthropometry import (
     template_targets,
     to_template,
 )
-from crowd.body import KEY_PARAM, PARAM_ID, build_model, deform
-from crowd.fit import (
+from crowd.sizing.body import KEY_PARAM, PARAM_ID, build_model, deform
+from crowd.sizing.fit import (
     _BOUNDS,
     ACCURACY_MM,
     CURVATURE_BODIES,
@@ -30,8 +32,6 @@ from crowd.fit import (
     fit,
     template_jacobian,
 )
-from crowd.landmarks import KEYS
-from crowd.resources import default_template_path
 
 ANSUR = SHARED / "data" / "ansur2"
 needs_ansur = pytest.mark.skipif(not ANSUR.is_dir(),
@@ -40,7 +40,7 @@ needs_ansur = pytest.mark.skipif(not ANSUR.is_dir(),
 # the mannequins reach within 1 mm: over 1,000 random subjects 99.7% of the women and 99.4% of
 # the men (60 here: 98.3% and 98.3%). Those left have a crotch-to-waist rise shorter than the
 # pelvis bone's bound allows, or (men) a front crotch curve the mannequin's lower torso cannot
-# make (crowd.fit's docstring, benchmarks/RESULTS.md).
+# make (crowd.sizing.fit's docstring, benchmarks/RESULTS.md).
 REACH = {"female": 0.96, "male": 0.96}
 SUBJECTS = 60
 

@@ -1,4 +1,4 @@
-"""glTF loading and saving (crowd.gltf_io) and the mesh helpers it uses (crowd.mesh).
+"""glTF loading and saving (crowd.exchange.gltf_io) and the mesh helpers it uses (crowd.mesh).
 
 Two sources of files: the sample models in ../shared/models (facts from their ATTRIBUTION.txt),
 and small skinned glTFs this file writes itself from arrays (`Gltf`), so that every refusal
@@ -21,7 +21,7 @@ import pygltflib
 import pytest
 
 from crowd.errors import GltfError
-from crowd.gltf_io import (
+from crowd.exchange.gltf_io import (
     FLOAT,
     SHORT,
     UNSIGNED_BYTE,
@@ -32,12 +32,7 @@ from crowd.gltf_io import (
     save,
 )
 from crowd.mesh import vertex_normals, weld_map
-from crowd.transforms import (
-    quat_from_axis_angle,
-    quat_to_matrix,
-    to_gltf,
-    trs_matrix,
-)
+from crowd.transforms import quat_from_axis_angle, quat_to_matrix, to_gltf, trs_matrix
 
 DTYPE = {UNSIGNED_BYTE: "<u1", SHORT: "<i2", UNSIGNED_SHORT: "<u2", UNSIGNED_INT: "<u4",
          FLOAT: "<f4"}
@@ -744,7 +739,7 @@ def test_shipped_mannequins_read_back_with_pygltflib():
     """Another reader agrees with ours on what the shipped mannequin files hold."""
     import pygltflib
 
-    from crowd.resources import scenes_dir
+    from crowd.exchange.resources import scenes_dir
 
     for name in ("mannequin_female.glb", "mannequin_male_tpose.glb"):
         ours = load(scenes_dir() / name)

@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from crowd.camera import Camera
-from crowd.crowdpose import Crowd, bake_clips
+from crowd.exchange.png import read_png, write_png
 from crowd.gpu import context
-from crowd.gpu.crowd_gpu import CrowdGPU, render_frame
-from crowd.png import read_png, write_png
+from crowd.gpu.passes import CrowdGPU, render_frame
+from crowd.motion.pose import Crowd, bake_clips
+from crowd.view.camera import Camera
 from helpers import cylinder_chain
 
 GOLDEN = Path(__file__).resolve().parent / "golden"

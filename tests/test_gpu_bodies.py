@@ -1,4 +1,5 @@
-"""Sized bodies on the GPU: the deform-and-skin pass against crowd.body (the numpy reference).
+"""Sized bodies on the GPU: the deform-and-skin pass against crowd.sizing.body (the numpy
+reference).
 
 Tolerances are physical: positions within 0.1 mm, normals within 1 degree.
 """
@@ -6,18 +7,18 @@ Tolerances are physical: positions within 0.1 mm, normals within 1 degree.
 import numpy as np
 from test_gpu_crowd import NORMAL_TOL_DEG, POS_TOL, random_crowd
 
-from crowd import gltf_io
-from crowd.crowdpose import bake_clips, crowd_palette
-from crowd.gpu.crowd_gpu import CrowdGPU
-from crowd.skinning import linear_blend_skin
+from crowd.exchange import gltf_io
+from crowd.gpu.passes import CrowdGPU
+from crowd.motion.pose import bake_clips, crowd_palette
+from crowd.motion.skinning import linear_blend_skin
 
 
 def test_sized_bodies_on_gpu_match_the_numpy_deformation():
     """64 people of random sizes at random times: the GPU's deform-and-skin equals
-    crowd.body.deform (the numpy reference) followed by LBS with each body's adapted
+    crowd.sizing.body.deform (the numpy reference) followed by LBS with each body's adapted
     skeleton, within 0.1 mm and 1 degree; the adapted skeleton's palettes match too."""
-    from crowd.body import PARAMS, build_model, coefficients, deform
-    from crowd.resources import default_template_path
+    from crowd.exchange.resources import default_template_path
+    from crowd.sizing.body import PARAMS, build_model, coefficients, deform
 
     tpl = gltf_io.load(default_template_path("female"))
     model = build_model(tpl)
@@ -47,13 +48,13 @@ def test_sized_bodies_on_gpu_match_the_numpy_deformation():
 
 
 def test_gpu_basis_is_the_numpy_basis_kept_sparse():
-    """deform_basis.comp (the closed form, one unit coefficient at a time) gives crowd.body's
+    """deform_basis.comp (the closed form, one unit coefficient at a time) gives crowd.sizing.body's
     basis: on sampled vertices every coefficient that moves the vertex or its Jacobian is
     kept, with its displacement and (J - I) t_a, (J - I) t_b; no other is."""
-    from crowd.body import build_model
+    from crowd.exchange.resources import default_template_path
     from crowd.gpu import context
-    from crowd.gpu.crowd_gpu import template_basis
-    from crowd.resources import default_template_path
+    from crowd.gpu.passes import template_basis
+    from crowd.sizing.body import build_model
 
     tpl = gltf_io.load(default_template_path("male"))
     model = build_model(tpl)

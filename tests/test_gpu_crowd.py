@@ -1,4 +1,5 @@
-"""The GPU pose and skin passes against their numpy twins (crowd.crowdpose + crowd.skinning).
+"""The GPU pose and skin passes against their numpy twins (crowd.motion.pose +
+crowd.motion.skinning).
 
 Tolerances are physical: positions within 0.1 mm, normals within 1 degree.
 """
@@ -9,11 +10,11 @@ import numpy as np
 import pytest
 
 from conftest import MODELS, MODELS_MISSING
-from crowd import gltf_io
-from crowd.crowdpose import Crowd, bake_clips, bake_error, crowd_palette, sample_baked
+from crowd.exchange import gltf_io
 from crowd.gpu import layout
-from crowd.gpu.crowd_gpu import CrowdGPU, render_frame
-from crowd.skinning import linear_blend_skin
+from crowd.gpu.passes import CrowdGPU, render_frame
+from crowd.motion.pose import Crowd, bake_clips, bake_error, crowd_palette, sample_baked
+from crowd.motion.skinning import linear_blend_skin
 from helpers import cylinder_chain
 
 POS_TOL = 1e-4  # m
@@ -130,7 +131,7 @@ def test_root_motion_accumulates_per_loop():
 def test_a_clip_that_loops_in_place_has_no_stride():
     """The mannequins' idle ends where it starts up to rounding (about 1e-18 m): that must
     not read as a walk, or a lane would give its players a lap time of 1e11 s."""
-    from crowd.resources import default_template_path
+    from crowd.exchange.resources import default_template_path
 
     baked = bake_clips(gltf_io.load(default_template_path("female")), ["walk", "idle"])
     assert baked.stride[0, 2] > 1.0
@@ -153,8 +154,8 @@ def test_makehuman_crowd_64_random_people():
 def test_culling_never_drops_a_visible_person():
     """Against a CPU test on the skinned vertices themselves: anyone with a vertex inside the
     frustum is kept; the GPU's verdicts equal the numpy twin's; and culling does cull."""
-    from crowd import culling
-    from crowd.camera import Camera, look_at, perspective
+    from crowd.view import culling
+    from crowd.view.camera import Camera, look_at, perspective
 
     tpl = cylinder_chain(lengths=(0.4, 0.4, 0.4))
     baked = bake_clips(tpl)
@@ -179,7 +180,7 @@ def test_culling_never_drops_a_visible_person():
 
 
 def test_reach_radius_holds_every_pose():
-    from crowd import culling
+    from crowd.view import culling
 
     tpl = cylinder_chain(lengths=(0.4, 0.4, 0.4))
     baked = bake_clips(tpl)
@@ -194,8 +195,8 @@ def test_reach_radius_holds_every_pose():
 def test_crowd_frame_draws_each_person_where_numpy_puts_it():
     """A small crowd drawn by the indirect multi-draw: the picture's silhouette is the union
     of the people's projected vertices (bounding box within 2 px), in their own colours."""
-    from crowd.camera import Camera
     from crowd.gpu.offscreen import BACKGROUND
+    from crowd.view.camera import Camera
 
     tpl = cylinder_chain(lengths=(0.4, 0.4, 0.4))
     baked = bake_clips(tpl)
@@ -233,7 +234,7 @@ def test_lane_walkers_wrap_on_gpu_as_in_numpy():
 
 
 def test_vertex_colours_replace_person_colours():
-    from crowd.camera import Camera
+    from crowd.view.camera import Camera
 
     tpl = cylinder_chain(lengths=(0.4, 0.4))
     baked = bake_clips(tpl)
@@ -258,7 +259,7 @@ def test_each_persons_silhouette_matches_its_own_vertices():
     """Four people apart from each other, each in its own hue: the pixels of each hue near a
     person (its projected box grown by 12 px; the people stand further apart) span that
     person's projected vertices within 2 px."""
-    from crowd.camera import Camera
+    from crowd.view.camera import Camera
 
     tpl = cylinder_chain(lengths=(0.4, 0.4, 0.4))
     baked = bake_clips(tpl)

@@ -2,11 +2,12 @@
 
 import numpy as np
 
-from crowd import culling, gltf_io, lod
-from crowd.camera import Camera, look_at, perspective
-from crowd.crowdpose import Crowd, bake_clips, crowd_palette
-from crowd.gpu.crowd_gpu import CrowdGPU, pixels_per_radian
-from crowd.resources import default_template_path
+from crowd.exchange import gltf_io
+from crowd.exchange.resources import default_template_path
+from crowd.gpu.passes import CrowdGPU, pixels_per_radian
+from crowd.motion.pose import Crowd, bake_clips, crowd_palette
+from crowd.view import culling, lod
+from crowd.view.camera import Camera, look_at, perspective
 
 
 def edges_of(tri):

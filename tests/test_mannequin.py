@@ -2,7 +2,7 @@
 
 Measurements here are taken on the mesh by this file's own slicer (plane through the triangles,
 loop around the limb, tape = convex-hull perimeter by scipy), independently of the field-based
-calibration in crowd.mannequin.
+calibration in crowd.mannequin.generator.
 """
 
 from __future__ import annotations
@@ -17,9 +17,11 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, cKDTree
 
-from crowd import gltf_io, mannequin, sdf, surface
-from crowd.animation import rest_pose
-from crowd.skinning import global_matrices, local_matrices, pose_template
+from crowd.exchange import gltf_io
+from crowd.mannequin import generator as mannequin
+from crowd.mannequin import sdf, surface
+from crowd.motion.animation import rest_pose
+from crowd.motion.skinning import global_matrices, local_matrices, pose_template
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"

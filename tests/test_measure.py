@@ -20,10 +20,8 @@ import pytest
 from rig_changes import SERIES, t_pose
 from scipy.spatial import ConvexHull
 
-from crowd import gltf_io, landmarks, measure, posture
-from crowd.anthropometry import ansur2_survey, survey_keys
-from crowd.cli import main
-from crowd.landmarks import (
+from crowd.analysis import landmarks, measure, posture
+from crowd.analysis.landmarks import (
     ACROMION_ABOVE_SHOULDER,
     ACROMION_OUTSIDE_SHOULDER,
     KEYS,
@@ -32,7 +30,7 @@ from crowd.landmarks import (
     analyse,
     section,
 )
-from crowd.measure import (
+from crowd.analysis.measure import (
     Band,
     Girth,
     MeasureError,
@@ -40,8 +38,11 @@ from crowd.measure import (
     loop_girth,
     plane_coordinates,
 )
-from crowd.posture import canonical_posture
-from crowd.rig import find_rig
+from crowd.analysis.posture import canonical_posture
+from crowd.analysis.rig import find_rig
+from crowd.app.cli import main
+from crowd.exchange import gltf_io
+from crowd.sizing.anthropometry import ansur2_survey, survey_keys
 from crowd.template import Template
 from crowd.transforms import quat_from_axis_angle, quat_to_matrix
 from helpers import cylinder_chain
@@ -321,7 +322,7 @@ def test_tilted_tube_and_tilted_plane():
 def test_tube_girth_follows_the_skinned_body():
     """Proxies found once on the bind pose measure the posed tube (the 'bend' clip turns the
     upper bone 90 degrees): the slice plane moves with the body."""
-    from crowd.skinning import pose_template
+    from crowd.motion.skinning import pose_template
 
     t = cylinder_chain(radius=R, lengths=(0.5, 0.5), rings_per_bone=8, sides=SIDES)
     c = _tube_loop(t, [0, 0.8, 0], [0, 1, 0])            # in the upper bone, rigidly moved
@@ -800,7 +801,7 @@ def test_cli_measure_into_a_closed_pipe():
     read, write = os.pipe()
     os.close(read)
     try:
-        res = subprocess.run([sys.executable, "-m", "crowd.cli", "measure", str(path)],
+        res = subprocess.run([sys.executable, "-m", "crowd.app.cli", "measure", str(path)],
                              stdout=write, stderr=subprocess.PIPE, text=True, timeout=300)
     finally:
         os.close(write)

@@ -34,7 +34,7 @@ def test_installed_package_compiles_its_shaders(wheel, tmp_path):
     target = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target",
                     str(target), str(wheel)], check=True)
-    code = ("import crowd.resources as r, crowd.gpu.shaders as s, crowd.gpu.context as c;"
+    code = ("import crowd.exchange.resources as r, crowd.gpu.shaders as s, crowd.gpu.context as c;"
             "print(r.shaders_dir()); s.program(c.headless(), 'mesh.vert', 'mesh.frag')")
     env = dict(os.environ, PYTHONPATH=str(target))
     res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, check=True,

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from scipy.ndimage import binary_dilation
 
-from crowd.camera import Camera
+from crowd.exchange.png import read_png, write_png
 from crowd.gpu.offscreen import BACKGROUND, render_meshes
-from crowd.png import read_png, write_png
-from crowd.skinning import pose_template
+from crowd.motion.skinning import pose_template
+from crowd.view.camera import Camera
 from helpers import cylinder_chain
 
 
@@ -66,9 +66,9 @@ def test_png_round_trip(tmp_path):
 def test_default_mannequin_walking_matches_its_skinned_vertices():
     """The picture `crowd render` makes by default (female mannequin, walk clip), checked
     against the skinned vertices it drew."""
-    from crowd import gltf_io
-    from crowd.render import pick_clip, render_frame
-    from crowd.resources import default_template_path
+    from crowd.app.render import pick_clip, render_frame
+    from crowd.exchange import gltf_io
+    from crowd.exchange.resources import default_template_path
 
     tpl = gltf_io.load(default_template_path("female"))
     assert pick_clip(tpl, None) == "walk"
@@ -82,7 +82,7 @@ def test_cli_render_writes_the_png_it_names(tmp_path):
     import sys
 
     out = tmp_path / "walk.png"
-    res = subprocess.run([sys.executable, "-m", "crowd.cli", "render", "--size", "200x250",
+    res = subprocess.run([sys.executable, "-m", "crowd.app.cli", "render", "--size", "200x250",
                           "--out", str(out)], capture_output=True, text=True, check=True)
     assert res.stdout.strip() == f"wrote {out}"
     assert read_png(out).shape == (250, 200, 3)

@@ -1,4 +1,4 @@
-"""Joint roles and bone frames (crowd.rig) on the sample models, and on those models moved,
+"""Joint roles and bone frames (crowd.analysis.rig) on the sample models, and on those models moved,
 renamed and re-framed the ways a user's rig may differ: Mixamo names, a Z-up or turned body
 off the origin, joint frames in arbitrary orientations, mirrored names, no names at all.
 
@@ -15,9 +15,7 @@ import pygltflib
 import pytest
 from rig_changes import CHANGES, MIXAMO, MOTION, SERIES, load, mixamo, renamed
 
-from crowd import gltf_io
-from crowd.errors import CrowdError
-from crowd.rig import (
+from crowd.analysis.rig import (
     REQUIRED_ROLES,
     ROLES,
     Rig,
@@ -27,7 +25,9 @@ from crowd.rig import (
     load_mapping,
     name_hint,
 )
-from crowd.skinning import pose_template
+from crowd.errors import CrowdError
+from crowd.exchange import gltf_io
+from crowd.motion.skinning import pose_template
 from crowd.template import Template
 from helpers import cylinder_chain
 
@@ -297,7 +297,7 @@ def test_mapping_cannot_rescue_a_tube(tmp_path):
 # --- our own mannequins ------------------------------------------------------------------
 
 def test_mannequin_roles_are_its_joint_names():
-    from crowd.resources import default_template_path
+    from crowd.exchange.resources import default_template_path
 
     path = default_template_path("female")
     if not path.is_file():

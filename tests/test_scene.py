@@ -4,7 +4,7 @@ bodies a scene's population gets."""
 import numpy as np
 import pytest
 
-from crowd.scene import SceneError, load_scene, place_people
+from crowd.scene.files import SceneError, load_scene, place_people
 
 
 def scene_file(tmp_path, body, template=True):
@@ -109,10 +109,10 @@ def test_a_scene_s_bodies_keep_the_template_s_chest_and_the_survey_s_percentiles
     """give_bodies maps the sampled people's relative keys to the mannequin and back
     (to_template, from_template): the chests keep the template's breadth, in proportion, and
     their percentiles are the survey's, not those of the mesh's full breadth."""
-    from crowd import gltf_io
-    from crowd.crowdscene import build_groups
-    from crowd.landmarks import KEYS
-    from crowd.resources import scenes_dir
+    from crowd.analysis.landmarks import KEYS
+    from crowd.exchange import gltf_io
+    from crowd.exchange.resources import scenes_dir
+    from crowd.scene.people import build_groups
 
     sc = load_scene(scenes_dir() / "small.toml")
     templates = {sex: gltf_io.load(p) for sex, p in sc.templates.items()}
@@ -126,7 +126,7 @@ def test_a_scene_s_bodies_keep_the_template_s_chest_and_the_survey_s_percentiles
 
 def _roots(groups, time):
     """(N, 2) x, z of everyone's root at `time`, posed by the pose pass's numpy twin."""
-    from crowd.crowdpose import sample_baked
+    from crowd.motion.pose import sample_baked
 
     out = []
     for g in groups:
@@ -168,9 +168,9 @@ TIMES = list(np.arange(0.0, 4.2, 0.05)) + list(np.random.default_rng(0).uniform(
 def test_nobody_in_a_shipped_scene_walks_through_anybody(name, walking):
     """The shipped scenes, everyone with the template's body: across the lanes' tracks, along
     them and where they cross, no two people's roots come within 0.85 m."""
-    from crowd import gltf_io
-    from crowd.crowdscene import build_groups
-    from crowd.resources import scenes_dir
+    from crowd.exchange import gltf_io
+    from crowd.exchange.resources import scenes_dir
+    from crowd.scene.people import build_groups
 
     sc = load_scene(scenes_dir() / f"{name}.toml")
     sc.source = "template"
@@ -187,10 +187,10 @@ def test_lanes_keep_walkers_apart_in_every_direction(tmp_path):
     """Lanes along x and z, both ways on each, every place taken, the people of their own
     sizes: the crossing rule holds for every pair of directions and for bodies whose legs
     (and so strides) differ."""
-    from crowd import gltf_io
-    from crowd.crowdscene import build_groups
-    from crowd.resources import default_template_path
-    from crowd.scene import _Lane, _lane_slots
+    from crowd.exchange import gltf_io
+    from crowd.exchange.resources import default_template_path
+    from crowd.scene.files import _Lane, _lane_slots
+    from crowd.scene.people import build_groups
 
     lanes = [[-9.0, -4.0, 9.0, -4.0], [9.0, 2.0, -9.0, 2.0], [-3.0, 9.0, -3.0, -9.0],
              [4.0, -9.0, 4.0, 9.0]]
@@ -215,9 +215,9 @@ def test_lanes_keep_walkers_apart_in_every_direction(tmp_path):
 
 
 def test_walkers_beyond_the_lanes_room_are_said(tmp_path):
-    from crowd import gltf_io
-    from crowd.crowdscene import build_groups
-    from crowd.resources import default_template_path
+    from crowd.exchange import gltf_io
+    from crowd.exchange.resources import default_template_path
+    from crowd.scene.people import build_groups
 
     female, male = default_template_path("female"), default_template_path("male")
     path = scene_file(tmp_path, f'[templates]\nfemale = "{female}"\nmale = "{male}"\n'
@@ -244,11 +244,11 @@ def test_at_a_crossing_two_men_s_skins_stay_apart(tmp_path):
     skins come is 21 cm at SLOT 2.6 m (at 2 m, under 1 cm: swinging hands met)."""
     from scipy.spatial import cKDTree
 
-    from crowd import gltf_io
-    from crowd.crowdpose import crowd_palette
-    from crowd.crowdscene import build_groups
-    from crowd.resources import default_template_path
-    from crowd.skinning import linear_blend_skin
+    from crowd.exchange import gltf_io
+    from crowd.exchange.resources import default_template_path
+    from crowd.motion.pose import crowd_palette
+    from crowd.motion.skinning import linear_blend_skin
+    from crowd.scene.people import build_groups
 
     body = GOOD.replace("count = 50", "count = 20").replace(
         "female_fraction = 0.4", "female_fraction = 0.0").replace(

@@ -1,4 +1,4 @@
-"""Segmentation (crowd.segmentation, paper §3.2.3-3.2.5): every vertex in exactly one
+"""Segmentation (crowd.analysis.segmentation, paper §3.2.3-3.2.5): every vertex in exactly one
 plausible segment, the same segments for the same body bound in A-pose and in T-pose, moved,
 re-framed or renamed, welded seams in one piece, defected weights harmless; and the
 `crowd segment` command.
@@ -16,15 +16,15 @@ import numpy as np
 import pytest
 from rig_changes import CHANGES, SERIES, load
 
-from crowd import gltf_io
-from crowd.animation import rest_pose
-from crowd.cli import main
+from crowd.analysis.rig import find_rig
+from crowd.analysis.segmentation import REGION_ID, REGIONS, SEGMENT_COLORS, SEGMENTS, segment
+from crowd.app.cli import main
+from crowd.exchange import gltf_io
+from crowd.exchange.png import read_png
+from crowd.exchange.resources import default_template_path
 from crowd.mesh import weld_map
-from crowd.png import read_png
-from crowd.resources import default_template_path
-from crowd.rig import find_rig
-from crowd.segmentation import REGION_ID, REGIONS, SEGMENT_COLORS, SEGMENTS, segment
-from crowd.skinning import global_matrices, local_matrices, pose_template
+from crowd.motion.animation import rest_pose
+from crowd.motion.skinning import global_matrices, local_matrices, pose_template
 from crowd.template import Template
 from crowd.transforms import decompose_trs, quat_from_axis_angle, quat_to_matrix
 
@@ -50,7 +50,7 @@ def areas(tpl: Template) -> np.ndarray:
 def rebound_in_t_pose(tpl: Template) -> Template:
     """The same body, vertex order and weights, bound with its upper arms horizontal: the arms
     are raised about the front axis through the shoulders by the rest pose's node transforms,
-    skinned with crowd.skinning, and the result taken as the new bind pose (inverse bind
+    skinned with crowd.motion.skinning, and the result taken as the new bind pose (inverse bind
     matrices from the new joint world matrices)."""
     rig = find_rig(tpl)
     local = local_matrices(rest_pose(tpl))[0]

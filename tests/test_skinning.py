@@ -6,8 +6,8 @@ Synthetic cases here; the sample models of ../shared are exercised in test_skinn
 import numpy as np
 import pytest
 
-from crowd.animation import sample_channel, sample_clip
-from crowd.skinning import global_matrices, linear_blend_skin, local_matrices, pose_template
+from crowd.motion.animation import sample_channel, sample_clip
+from crowd.motion.skinning import global_matrices, linear_blend_skin, local_matrices, pose_template
 from crowd.template import Channel
 from crowd.transforms import quat_from_axis_angle, quat_to_matrix, transform_points
 from helpers import cylinder_chain

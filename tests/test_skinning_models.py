@@ -11,8 +11,8 @@ import pygltflib
 import pytest
 
 from conftest import MODELS, MODELS_MISSING
-from crowd import gltf_io
-from crowd.skinning import pose_template
+from crowd.exchange import gltf_io
+from crowd.motion.skinning import pose_template
 from crowd.transforms import quat_to_matrix
 
 pytestmark = pytest.mark.skipif(not MODELS.is_dir(), reason=MODELS_MISSING)

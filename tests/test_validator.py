@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from conftest import MODELS, MODELS_MISSING
-from crowd import gltf_io
+from crowd.exchange import gltf_io
 
 ROOT = Path(__file__).resolve().parents[1]
 NODE_MODULES = ROOT / ".venv" / "node" / "node_modules"
@@ -50,7 +50,7 @@ def test_saved_sample_models_validate(rel, tmp_path):
 
 @pytest.mark.parametrize("name", ["mannequin_female.glb", "mannequin_male_tpose.glb"])
 def test_shipped_mannequins_validate(name):
-    from crowd.resources import scenes_dir
+    from crowd.exchange.resources import scenes_dir
 
     report = validate(scenes_dir() / name)
     assert report["issues"]["numErrors"] == 0, errors(report)
@@ -61,7 +61,7 @@ def test_cli_mannequin_output_validates(tmp_path):
     import sys
 
     out = tmp_path / "m.glb"
-    subprocess.run([sys.executable, "-m", "crowd.cli", "mannequin", "--sex", "male", "--pose",
+    subprocess.run([sys.executable, "-m", "crowd.app.cli", "mannequin", "--sex", "male", "--pose",
                     "t", "--out", str(out)], check=True, capture_output=True, timeout=600)
     report = validate(out)
     assert report["issues"]["numErrors"] == 0, errors(report)

@@ -1,7 +1,7 @@
 """Compute ANSUR II means and standard deviations and write `crowd/data/ansur2_means.json`.
 
-The mannequin generator (`crowd.mannequin`) takes its target proportions from that JSON, so the
-package never needs the raw survey at run time. Re-run after the raw data change:
+The mannequin generator (`crowd.mannequin.generator`) takes its target proportions from that JSON,
+so the package never needs the raw survey at run time. Re-run after the raw data change:
 
     python tools/ansur_means.py [--data /path/to/ansur2] [--out crowd/data/ansur2_means.json]
 
@@ -17,8 +17,8 @@ import json
 import math
 from pathlib import Path
 
-from crowd.anthropometry import ANSUR2_DIR, SEXES, ansur2_survey
-from crowd.io_util import atomic_write_text
+from crowd.exchange.io_util import atomic_write_text
+from crowd.sizing.anthropometry import ANSUR2_DIR, SEXES, ansur2_survey
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "crowd" / "data" / "ansur2_means.json"
 

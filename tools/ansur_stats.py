@@ -1,8 +1,8 @@
 """Compute the ANSUR II population model shipped as `crowd/data/ansur2_stats.json`.
 
-For each sex: every measurement key with an ANSUR II counterpart (crowd.landmarks), plus
+For each sex: every measurement key with an ANSUR II counterpart (crowd.analysis.landmarks), plus
 stature and weight, as a Gaussian copula — the empirical quantiles of each key and the
-correlation of their normal scores (see crowd.anthropometry for why) — and the plain means,
+correlation of their normal scores (see crowd.sizing.anthropometry for why) — and the plain means,
 SDs and correlations for checks. Numbers only; re-run after the raw data change:
 
     python tools/ansur_stats.py [--data ../shared/data/ansur2] [--out crowd/data/ansur2_stats.json]
@@ -14,7 +14,8 @@ import argparse
 import json
 from pathlib import Path
 
-from crowd.anthropometry import (
+from crowd.exchange.io_util import atomic_write_text
+from crowd.sizing.anthropometry import (
     ANSUR2_DIR,
     SEXES,
     STATS_PATH,
@@ -22,7 +23,6 @@ from crowd.anthropometry import (
     fit_copula,
     survey_keys,
 )
-from crowd.io_util import atomic_write_text
 
 
 def compute(data_dir: Path) -> dict:

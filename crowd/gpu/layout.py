@@ -86,9 +86,9 @@ CLIP_INFO = Struct("ClipInfo", [
     ("root_rest", "vec4", "xyz: the root-motion node's template rest translation, w: 0"),
 ])
 
-# The body-independent terms of the size deformation of one template vertex (crowd.body's
+# The body-independent terms of the size deformation of one template vertex (crowd.sizing.body's
 # vertex_terms): four influences, the five length chains, every bone's length clamp and the
-# trunk field. Twin: crowd.body._evaluate. Read only when a template's basis is built.
+# trunk field. Twin: crowd.sizing.body._evaluate. Read only when a template's basis is built.
 MAX_DEFORM_BONES = 32
 LENGTH_CHAIN_COUNT = 5
 DEFORM_VERTEX = Struct("DeformVertex", [
@@ -119,8 +119,8 @@ DEFORM_BONE = Struct("DeformBone", [
                       "z: the bone's index in the body model, w: 0"),
 ])
 
-# The size deformation is linear in a body's coefficient row c (crowd.body): a vertex moves by
-# sum_k c_k a_k and its Jacobian is I + sum_k c_k B_k. The deform-and-skin pass reads that
+# The size deformation is linear in a body's coefficient row c (crowd.sizing.body): a vertex moves
+# by sum_k c_k a_k and its Jacobian is I + sum_k c_k B_k. The deform-and-skin pass reads that
 # basis sparsely, only the coefficients that move the vertex (about 13 of ~90 on the
 # mannequins), built once per template from the closed form above (deform_basis.comp). Normals
 # follow as (J t_a) x (J t_b) = cof(J) n for two tangents with t_a x t_b = n, so a term needs

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import moderngl
 import numpy as np
 
-from ..camera import Camera
+from ..view.camera import Camera
 from . import context, shaders
 
 BACKGROUND = (0.93, 0.94, 0.96)  # sRGB, also the value tests expect in empty pixels

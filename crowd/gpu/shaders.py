@@ -20,7 +20,7 @@ from pathlib import Path
 import moderngl
 
 from ..errors import CrowdError
-from ..resources import shaders_dir
+from ..exchange.resources import shaders_dir
 
 _INCLUDE = re.compile(r'^\s*#\s*include\s+"([^"]+)"\s*$')
 _VERSION = re.compile(r"^\s*#\s*version\s+\d+")

@@ -1,10 +1,10 @@
 """The 21 body measurements of the paper's Table 1, found on a template once (§3.5.1).
 
 `analyse(template)` slices the mesh, re-posed from its bind pose into the canonical posture
-(`crowd.posture`: upper arms 50 degrees under the horizontal, whatever posture it is bound
-in), with planes placed from the rig (`crowd.rig`) and restricted to the body regions of the
-segmentation (`crowd.segmentation`), and returns a
-`crowd.measure.Measurer`: the rules that placed each slice, and the template's slices round
+(`crowd.analysis.posture`: upper arms 50 degrees under the horizontal, whatever posture it is bound
+in), with planes placed from the rig (`crowd.analysis.rig`) and restricted to the body regions of
+the segmentation (`crowd.analysis.segmentation`), and returns a
+`crowd.analysis.measure.Measurer`: the rules that placed each slice, and the template's slices round
 each place a rule can move to on another body (a band), as edge proxies (v_i, v_j, r). It
 measures any deformed copy of the template, vectorised over thousands of bodies, by
 evaluating the rules on that body's own joints and surface: what a fresh analysis of the
@@ -65,7 +65,7 @@ the full breadth of the chest's section, where ANSUR's caliper, with the arms ha
 short of it (the survey's mean breadth, depth and girth fit no convex section: the girth is
 92-98% of the perimeter of their rectangle; the mannequins read 2.9-4.6 SD wide). Survey
 values become a template's targets there as ratios to the survey's mean (for the crotch
-curves, of what they add to the crotch-to-waist rise; `crowd.anthropometry.to_template`), so
+curves, of what they add to the crotch-to-waist rise; `crowd.sizing.anthropometry.to_template`), so
 that fitting a typical person keeps the template's seat and chest, instead of doubling the
 one and making the other narrow and deep.
 
@@ -83,7 +83,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import CrowdError
+from ..errors import CrowdError
+from ..mesh import weld_map
+from ..template import Template
 from .measure import (
     Band,
     Curve,
@@ -99,11 +101,9 @@ from .measure import (
     hull_perimeter_xy,
     plane_coordinates,
 )
-from .mesh import weld_map
 from .posture import Posture, canonical_posture
 from .rig import Rig, find_rig
 from .segmentation import REGION_ID, Segmentation, segment, segment_cuts
-from .template import Template
 
 # ANSUR II's mean omphalion sits this fraction of the way from the hip joints up to the neck
 # joint, taking the hip joint at trochanterion - 12 mm and the neck joint at cervicale - 15 mm:
@@ -673,7 +673,8 @@ def analyse(template: Template, rig: Rig | None = None,
             segmentation: Segmentation | None = None) -> Measurer:
     """Find the 21 landmarks of Table 1 on `template` and return their Measurer.
 
-    rig, segmentation : found with `crowd.rig.find_rig` / `crowd.segmentation.segment` when
+    rig, segmentation : found with `crowd.analysis.rig.find_rig` /
+    `crowd.analysis.segmentation.segment` when
         None (pass them when you have them: both are deterministic functions of the template).
     Raises LandmarkError naming the template and the landmark that cannot be placed.
     """

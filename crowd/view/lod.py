@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .template import Template
+from ..template import Template
 
 # Grid cells as fractions of the body's height, one per coarser level.
 LOD_CELLS = (0.018, 0.04)

@@ -10,8 +10,9 @@ multivariate normal would put a 2.5 m woman or a negative girth in every few tho
 and cannot hold the girths' right skew; the copula does both at the cost of 21 x 201 numbers.
 The model is computed by `tools/ansur_stats.py` into `crowd/data/ansur2_stats.json`.
 
-Keys follow `crowd.landmarks.LANDMARKS`, which names the ANSUR II variable behind each (some are
-differences, e.g. waist_knee_length = waistheightomphalion - kneeheightmidpatella). Two keys
+Keys follow `crowd.analysis.landmarks.LANDMARKS`, which names the ANSUR II variable behind each
+(some are differences, e.g. waist_knee_length = waistheightomphalion - kneeheightmidpatella). Two
+keys
 have no ANSUR II variable — knee_girth and scye_length — so `ansur2` samples leave them out and
 a fitted body keeps them as its other measurements make them. The crotch curves and the chest
 width measure their variables otherwise than ANSUR did (`Landmark.relative`): samples and
@@ -37,15 +38,15 @@ from statistics import NormalDist
 
 import numpy as np
 
-from .errors import CrowdError
+from ..errors import CrowdError
 
 SEXES = ("female", "male")
 SOURCES = ("ansur2", "table2")
 SURVEY_FILES = {"female": "ANSUR II FEMALE Public.csv", "male": "ANSUR II MALE Public.csv"}
 # The public CSVs beside the repository (../shared/data/ansur2, see SOURCE.txt there); only
 # tests and the scripts that derive the shipped statistics read them.
-ANSUR2_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "ansur2"
-STATS_PATH = Path(__file__).resolve().parent / "data" / "ansur2_stats.json"
+ANSUR2_DIR = Path(__file__).resolve().parents[3] / "shared" / "data" / "ansur2"
+STATS_PATH = Path(__file__).resolve().parents[1] / "data" / "ansur2_stats.json"
 EXTRA_COLUMNS = ("weight_kg",)
 QUANTILES = 201  # points of each key's empirical distribution kept in the shipped model
 
@@ -153,7 +154,7 @@ def survey_means(sex: str, source: str = "ansur2") -> dict[str, float]:
 
 def relative_keys() -> set[str]:
     """The keys `to_template` maps (`Landmark.relative`)."""
-    from .landmarks import LANDMARKS
+    from ..analysis.landmarks import LANDMARKS
 
     return {lm.key for lm in LANDMARKS if lm.relative}
 
@@ -227,8 +228,8 @@ def _scaled(v, factor: float):
 
 
 def ansur_expression(key: str) -> str | None:
-    """The ANSUR II variable (or 'a - b') behind a key, from crowd.landmarks."""
-    from .landmarks import LANDMARKS
+    """The ANSUR II variable (or 'a - b') behind a key, from crowd.analysis.landmarks."""
+    from ..analysis.landmarks import LANDMARKS
 
     for lm in LANDMARKS:
         if lm.key == key:
@@ -239,7 +240,7 @@ def ansur_expression(key: str) -> str | None:
 def survey_keys(survey: Survey, weight: bool = True) -> dict[str, np.ndarray]:
     """Every key with an ANSUR II counterpart -> (n,) mm (a difference of two columns where
     the landmark says so), plus weight_kg unless not `weight`."""
-    from .landmarks import KEYS
+    from ..analysis.landmarks import KEYS
 
     out = {}
     for key in KEYS:
@@ -591,7 +592,7 @@ def read_people_csv(path: str | Path) -> tuple[list[str], np.ndarray, dict[str, 
     """A `crowd sample` CSV (or any with a header of person, sex and measurement keys, one
     person a row, mm): (ids (N,), sex (N,) str, {key: (N,) mm}); columns that are no key
     (weight_kg) are left out. PopulationError naming the file, row and column otherwise."""
-    from .landmarks import KEYS
+    from ..analysis.landmarks import KEYS
 
     path = Path(path)
     try:
@@ -636,7 +637,7 @@ def read_people_csv(path: str | Path) -> tuple[list[str], np.ndarray, dict[str, 
 
 def write_csv(path: str | Path, pop: Population) -> Path:
     """One row per person: index, sex, then every key (mm; weight in kg), written atomically."""
-    from .io_util import atomic_write_text
+    from ..exchange.io_util import atomic_write_text
 
     lines = [",".join(["person", "sex", *pop.keys])]
     for i in range(len(pop.sex)):
@@ -660,7 +661,7 @@ def plot_population(path: str | Path, pop: Population,
 
     import matplotlib.pyplot as plt
 
-    from .io_util import atomic_write_bytes
+    from ..exchange.io_util import atomic_write_bytes
 
     models = models or (load_models() if pop.source == "ansur2" else None)
     keys = pop.keys

@@ -1,18 +1,19 @@
 """Measuring bodies by rules that place each slice anew, vectorised over N bodies (§3.5.1).
 
-The analysis (`crowd.landmarks.analyse`) slices the template once and keeps every intersection
-point as the paper does (eq. 5): the cut edge (v_i, v_j) and where on it the plane crossed,
+The analysis (`crowd.analysis.landmarks.analyse`) slices the template once and keeps every
+intersection point as the paper does (eq. 5): the cut edge (v_i, v_j) and where on it the plane
+crossed,
 as the fraction r of the edge from v_i (the paper's ratio |v_i - x| / |x - v_j| is r / (1 - r)).
 Unlike the paper's frozen proxies, a body is measured by the same rules that placed the
 template's slices, evaluated on the body itself: `Measurer.measure(positions, joints)` takes
 its bind-pose vertices and the joints of its skeleton, re-poses them into the canonical
-posture (`crowd.posture`, by the turn its own arms need), and
+posture (`crowd.analysis.posture`, by the turn its own arms need), and
 
 - sets its levels and planes from its own joints, soles, crown and crotch (`Level`, `Plane`):
   the waist 27% of the way from the hip joints to the neck joint, the thigh 1.8% of stature
   below the crotch along the thigh bone, a wrist at the wrist joint, ...;
 - cuts each slice there from the template's slices kept round it (`Band`: a slice every
-  1.7 mm over the reach of the rule, `crowd.landmarks.BAND_STEP`): the one nearest the
+  1.7 mm over the reach of the rule, `crowd.analysis.landmarks.BAND_STEP`): the one nearest the
   body's plane is cut again by that plane on its own edges, the third edges of the triangles
   it crosses and the edges at the same angle on its neighbours (`Measurer._cut`), which
   gives the body's own section there, as a fresh slice of its mesh would;
@@ -27,7 +28,7 @@ or exactly scaled.
 Girths are what a tape measures: the perimeter of the convex hull of the slice points in the
 slice's plane (`convex_hull_perimeter`); the plain polygon perimeter (eq. 6) is available with
 `girth="polygon"`. Each body's frame: up from the feet joints to the head joint, left across the
-hip and shoulder joints, as `crowd.rig` finds a template's.
+hip and shoulder joints, as `crowd.analysis.rig` finds a template's.
 
 Arrays are laid out coordinate- and point-major internally ((3, P, N): per coordinate, one
 row of N bodies per point), which keeps every step a plain array operation over N bodies at
@@ -42,7 +43,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import CrowdError
+from ..errors import CrowdError
 from .posture import FRAME_ROLES, SIDES, arm_angle, body_axes, turn
 
 MM_PER_M = 1000.0  # templates are in metres (glTF), measurements in millimetres (ANSUR)
@@ -550,9 +551,9 @@ class Landmark:
     table2 : the ANSUR (1988) measurement number Table 2 gives, as printed ('119-73').
     definition : how it is measured here, in one line.
     relative : the landmark measures what `ansur2` is, but not as ANSUR measured it, by an
-        amount the mesh cannot tell (`crowd.landmarks`): survey values become a template's
+        amount the mesh cannot tell (`crowd.analysis.landmarks`): survey values become a template's
         targets as ratios to the survey's mean (the crotch curves: of their excess over the
-        rise; `crowd.anthropometry.to_template`).
+        rise; `crowd.sizing.anthropometry.to_template`).
     """
 
     key: str
@@ -690,7 +691,7 @@ PLACE_POINTS = 8
 # hull_hints' key of the ring a band's kept hull belongs to, less the band's program index.
 BAND_RING = -1000
 # Joints every body's frame is taken from: up from the feet to the head, left across the hips
-# and the shoulders (as `crowd.rig` finds the template's).
+# and the shoulders (as `crowd.analysis.rig` finds the template's).
 FRAME_JOINTS = ("head", "foot_l", "foot_r", "thigh_l", "thigh_r", "upper_arm_l", "upper_arm_r")
 
 
@@ -785,8 +786,8 @@ class _Body:
 class Measurer:
     """The landmarks of one template as proxies; measures any number of deformed copies.
 
-    Built once per template by `crowd.landmarks.analyse`. Arrays index the template's vertices
-    only through `vertices` and its joints only through `joints`; everything else indexes
+    Built once per template by `crowd.analysis.landmarks.analyse`. Arrays index the template's
+    vertices only through `vertices` and its joints only through `joints`; everything else indexes
     into those or into the proxy points. A body is given as its positions and its joints (the
     skeleton it is bound to); every rule that places a slice is evaluated on it anew.
 
@@ -802,7 +803,7 @@ class Measurer:
         (1 - r) v_i + r v_j of its edge (i, j).
     rings : the slice loops that Girth and Band programs measure.
     values : (21,) float64 the template's own measurements, mm.
-    posture : the canonical posture bodies are measured in (`crowd.posture`): per side
+    posture : the canonical posture bodies are measured in (`crowd.analysis.posture`): per side
         (SIDES order) the rows its upper arm moves (K,) and their weights (K,). Every body's
         rows are re-posed into it, by a turn found from its own joints, before anything is
         measured. Empty: measured as bound.
@@ -1057,7 +1058,7 @@ class Measurer:
 
     def _posed(self, xs: np.ndarray) -> np.ndarray:
         """(3, U + A, n) bind-pose rows, a chunk's own -> re-posed in place into the canonical
-        posture (`crowd.posture`), each body by the turn its own joints give."""
+        posture (`crowd.analysis.posture`), each body by the turn its own joints give."""
         if not self.posture:
             return xs
         u = self.vertices.shape[0]

@@ -5,10 +5,11 @@ animated body:
 
 1. a skeleton of 22 H-Anim-like joints placed from ANSUR II landmark heights and lengths
    (`crowd/data/ansur2_means.json`, written by `tools/ansur_means.py`);
-2. a smooth implicit body around it (`crowd.sdf`: swept super-ellipses for torso and limbs,
+2. a smooth implicit body around it (`crowd.mannequin.sdf`: swept super-ellipses for torso and
+limbs,
    ellipsoids for bust, buttocks, knees and head, round cones for thumb and nose, merged by
    smooth minimums), whose girths are calibrated on slices of the field to the survey means;
-3. a closed manifold mesh of it (`crowd.surface`: surface nets, projection onto the field,
+3. a closed manifold mesh of it (`crowd.mannequin.surface`: surface nets, projection onto the field,
    tangential relaxation);
 4. skin weights from distances to the bones, restricted per body region, smoothed over the mesh,
    with a rig-like falloff at the shoulders: the torso below them follows the spine alone;
@@ -20,7 +21,7 @@ mesh with the arms raised by linear blend skinning, so vertex i is the same body
 
 Regenerate the shipped files (`scenes/mannequin_{female,male}[_tpose].glb`) with
 
-    python -c 'from crowd.mannequin import write_mannequins; write_mannequins("scenes")'
+    python -c 'from crowd.mannequin.generator import write_mannequins; write_mannequins("scenes")'
 """
 
 from __future__ import annotations
@@ -32,21 +33,16 @@ from pathlib import Path
 
 import numpy as np
 
+from ..mesh import vertex_normals
+from ..motion.skinning import global_matrices, linear_blend_skin
+from ..template import Channel, Clip, Template
+from ..transforms import matrix_to_quat, quat_from_axis_angle, quat_multiply, trs_matrix
 from . import sdf, surface
-from .mesh import vertex_normals
-from .skinning import global_matrices, linear_blend_skin
-from .template import Channel, Clip, Template
-from .transforms import (
-    matrix_to_quat,
-    quat_from_axis_angle,
-    quat_multiply,
-    trs_matrix,
-)
 
 SEXES = ("female", "male")
 POSES = ("a", "t")
 VERSION = 3
-MEANS_PATH = Path(__file__).resolve().parent / "data" / "ansur2_means.json"
+MEANS_PATH = Path(__file__).resolve().parents[1] / "data" / "ansur2_means.json"
 
 GRID_STEP = 0.0095          # metres; surface-nets cell, sets the vertex count (~1.5 area / h^2)
 A_POSE_DEG = 45.0           # arms below horizontal in the bind pose
@@ -280,8 +276,8 @@ def _body(sex: str, m: dict[str, float], skel: Skeleton, gain: dict[str, float])
     # Buttocks and bust (pecs): ellipsoids blended into the torso. The man's buttocks end at
     # the crotch: 2 cm lower, they made the back of the seat between the legs its lowest
     # point, 35 mm behind the hip joints instead of 7 mm; that point splits the front and back
-    # crotch curves (crowd.landmarks), and a split that far back left the front curve too long
-    # for a fifth of ANSUR II's men. (The woman's seat gains nothing from it.)
+    # crotch curves (crowd.analysis.landmarks), and a split that far back left the front curve too
+    # long for a fifth of ANSUR II's men. (The woman's seat gains nothing from it.)
     if female:
         butt = sdf.Ellipsoid((0.068, yb + 0.02, -0.07), np.array((0.085, 0.095, 0.078)) * gh)
         bust_c, bust_r = (0.084, ych - 0.012, 0.074), (0.062, 0.058, 0.044)
@@ -1041,7 +1037,7 @@ FILES = {("female", "a"): "mannequin_female.glb", ("male", "a"): "mannequin_male
 
 def write_mannequins(out_dir: str | Path) -> list[Path]:
     """Build and save the four shipped mannequins into out_dir; returns their paths."""
-    from . import gltf_io
+    from ..exchange import gltf_io
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

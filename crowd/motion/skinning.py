@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..template import Template
+from ..transforms import trs_matrix
 from .animation import LocalPose, sample_clip
-from .template import Template
-from .transforms import trs_matrix
 
 # Bounds the float64 (chunk, V, 3, 4) blend temporaries to about 200 MB.
 _CHUNK_ELEMENTS = 2_000_000

@@ -17,8 +17,9 @@ below it, summed) goes to
     x' = x + w (R - I)(x - q)      R: the turn about front, q: the shoulder joint,
 
 Rodrigues' formula over (3, ...) arrays (`turn`), so one function re-poses a template's whole
-mesh (`Posture.apply`) and the proxy rows of thousands of bodies (`crowd.measure.Measurer`).
-Entry points: `canonical_posture(template, rig)` -> Posture; `body_axes`, `arm_angle`, `turn`.
+mesh (`Posture.apply`) and the proxy rows of thousands of bodies
+(`crowd.analysis.measure.Measurer`). Entry points: `canonical_posture(template, rig)` -> Posture;
+`body_axes`, `arm_angle`, `turn`.
 """
 
 from __future__ import annotations
@@ -27,8 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..template import Template
 from .rig import SIDES, Rig
-from .template import Template
 
 # Degrees under the horizontal: near the templates' own bindings (the mannequins 45, the
 # MakeHuman bodies 47-49), so that a fitted body's arms stay clear of its chest, and low enough

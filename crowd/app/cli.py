@@ -7,7 +7,7 @@ import os
 import sys
 from pathlib import Path
 
-from .errors import CrowdError
+from ..errors import CrowdError
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -43,9 +43,9 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 
 def cmd_mannequin(args: argparse.Namespace) -> int:
-    from . import gltf_io
-    from .mannequin import build_mannequin, write_mannequins
-    from .resources import default_template_path
+    from ..exchange import gltf_io
+    from ..exchange.resources import default_template_path
+    from ..mannequin.generator import build_mannequin, write_mannequins
 
     if args.all:
         for path in write_mannequins(Path(args.out) if args.out else
@@ -61,10 +61,10 @@ def cmd_mannequin(args: argparse.Namespace) -> int:
 def cmd_segment(args: argparse.Namespace) -> int:
     import json
 
-    from . import gltf_io
-    from .png import write_png
-    from .rig import find_rig
-    from .segmentation import picture, segment
+    from ..analysis.rig import find_rig
+    from ..analysis.segmentation import picture, segment
+    from ..exchange import gltf_io
+    from ..exchange.png import write_png
 
     tpl = gltf_io.load(args.template)
     rig = find_rig(tpl, args.roles)
@@ -90,10 +90,10 @@ def cmd_segment(args: argparse.Namespace) -> int:
 def cmd_measure(args: argparse.Namespace) -> int:
     import json
 
-    from . import gltf_io
-    from .export import template_warnings
-    from .landmarks import analyse
-    from .rig import find_rig
+    from ..analysis.landmarks import analyse
+    from ..analysis.rig import find_rig
+    from ..exchange import gltf_io
+    from ..sizing.export import template_warnings
 
     tpl = gltf_io.load(args.template)
     rig = find_rig(tpl, args.roles)
@@ -123,7 +123,7 @@ def cmd_measure(args: argparse.Namespace) -> int:
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
-    from .export import read_request, write_avatar, write_avatars
+    from ..sizing.export import read_request, write_avatar, write_avatars
 
     request = read_request(args.targets, sex=args.sex)
     if args.out_dir:
@@ -157,8 +157,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    from ..exchange.resources import scenes_dir
     from .demo import run_demo
-    from .resources import scenes_dir
 
     scene = Path(args.scene) if args.scene else scenes_dir() / "plaza.toml"
     run_demo(scene, instances=args.instances, seed=args.seed, size=args.size or (1280, 720),
@@ -168,7 +168,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_sample(args: argparse.Namespace) -> int:
-    from .anthropometry import plot_population, sample_population, write_csv
+    from ..sizing.anthropometry import plot_population, sample_population, write_csv
 
     pop = sample_population(args.count, sex=args.sex, source=args.source, seed=args.seed)
     out = write_csv(args.out, pop)
@@ -194,9 +194,9 @@ def _counts(text: str) -> list[int]:
 def cmd_bench(args: argparse.Namespace) -> int:
     import json
 
-    from . import gltf_io
+    from ..exchange import gltf_io
+    from ..exchange.resources import default_template_path
     from .bench import run_bench
-    from .resources import default_template_path
 
     tpl = gltf_io.load(args.template or default_template_path("female"))
     log = (lambda *a, **k: print(*a, file=sys.stderr, **k)) if args.json else print

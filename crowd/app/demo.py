@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .camera import Camera, look_at, perspective
-from .errors import CrowdError
+from ..errors import CrowdError
+from ..view.camera import Camera, look_at, perspective
 
 SOFTWARE_VERTEX_BUDGET = 400_000  # skinned vertices per frame that keep llvmpipe interactive
 SPEEDS = (0.0625, 0.125, 0.25, 0.5, 1.0, 1.5, 2.0, 4.0)
@@ -101,8 +101,8 @@ class CrowdView:
 
     def __init__(self, ctx, scene_path: Path, instances: int | None, seed: int | None,
                  size: tuple[int, int], log=print):
-        from . import gltf_io
-        from .scene import load_scene
+        from ..exchange import gltf_io
+        from ..scene.files import load_scene
 
         self.ctx = ctx
         self.log = log
@@ -118,7 +118,7 @@ class CrowdView:
         self.populate()
         if self.count < self.scene.count:
             # A cut-down crowd stands round the target: come close enough to see it.
-            from .crowdscene import ground_positions
+            from ..scene.people import ground_positions
 
             spread = max(float(np.linalg.norm(ground_positions(g)[:, [0, 2]]
                                               - self.orbit.target[[0, 2]], axis=1).max())
@@ -126,7 +126,7 @@ class CrowdView:
             self.orbit.distance = min(self.orbit.distance, max(6.0, 2.2 * spread + 3.0))
 
     def _crowd_size(self, instances: int | None) -> int:
-        from .gpu.context import renderer_name
+        from ..gpu.context import renderer_name
 
         if instances is not None:
             return instances
@@ -143,8 +143,8 @@ class CrowdView:
 
     def populate(self) -> None:
         """(Re)build every person from the current seed."""
-        from .crowdscene import build_groups
-        from .gpu.crowd_gpu import CrowdGPU
+        from ..gpu.passes import CrowdGPU
+        from ..scene.people import build_groups
 
         for p in self.pipelines:
             p.release()
@@ -164,7 +164,7 @@ class CrowdView:
             self.state.time += dt * self.state.speed
 
     def frame(self, fbo) -> None:
-        from .gpu.crowd_gpu import draw_frame
+        from ..gpu.passes import draw_frame
 
         draw_frame(self.pipelines, self.state.time, self.camera(), fbo)
 
@@ -200,7 +200,7 @@ class CrowdView:
 
     def recolor(self) -> None:
         """Clothing colours, or every vertex in the colour of its body segment."""
-        from .segmentation import SEGMENT_COLORS, segment
+        from ..analysis.segmentation import SEGMENT_COLORS, segment
 
         for g, p in zip(self.groups, self.pipelines, strict=True):
             if self.state.by_segment:
@@ -224,9 +224,9 @@ class CrowdView:
 def run_headless(scene: Path, instances: int | None, seed: int | None, size: tuple[int, int],
                  frames: int, out_dir: Path, screenshot: Path | None) -> Path:
     """Render `frames` frames at 30 fps of scene time into out_dir/frame_NNNN.png."""
-    from .gpu import context
-    from .gpu.crowd_gpu import render_frame
-    from .png import write_png
+    from ..exchange.png import write_png
+    from ..gpu import context
+    from ..gpu.passes import render_frame
 
     ctx = context.headless()
     view = CrowdView(ctx, scene, instances, seed, size)
@@ -332,7 +332,7 @@ class Window:
 
     def pick(self, x: float, y: float) -> None:
         """Print the person under the cursor (window coordinates, top-left origin)."""
-        from .picking import describe_pick
+        from ..view.picking import describe_pick
 
         w, h = self.glfw.get_window_size(self.win)
         fw, fh = self.view.size
@@ -344,7 +344,7 @@ class Window:
         return np.frombuffer(raw, np.uint8).reshape(fh, fw, 3)[::-1].copy()
 
     def screenshot(self, path: Path) -> Path:
-        from .png import write_png
+        from ..exchange.png import write_png
 
         out = write_png(path, self.read_rgb())
         self.view.state.screenshots.append(out)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .template import Template
+from ..template import Template
 
 
 def frustum_planes(view_proj: np.ndarray) -> np.ndarray:

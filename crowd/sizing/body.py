@@ -21,8 +21,8 @@ dropped, smoothed over the mesh over SMOOTH_WIDTH; `BodyModel`), for one body (v
 skin's bind space, metres):
 
 Length (§3.4: scale along the bone in its LCS, shift the children by the same amount). Bone j
-has joint q_j, unit axis e_j (its LCS +X, `crowd.rig`), length l_j to its chain child (0 for
-leaves) and ramp h_j = min(RAMP_MAX, RAMP_FRACTION l_j). With x_j = (p - q_j) . e_j,
+has joint q_j, unit axis e_j (its LCS +X, `crowd.analysis.rig`), length l_j to its chain child (0
+for leaves) and ramp h_j = min(RAMP_MAX, RAMP_FRACTION l_j). With x_j = (p - q_j) . e_j,
 
     s_j(x) = 0 (x <= 0) | x^2/(4h) (x < 2h) | x - h (x < l - 2h) | l - 2h - (l - x)^2/(4h)
              (x < l) | l - 2h (x >= l)                        a C1 clamp of x to [0, l]
@@ -127,14 +127,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import CrowdError
-from .landmarks import KEYS, analyse, mid_scye_height
-from .measure import Measurer
-from .mesh import weld_map
-from .rig import SIDES, Rig, find_rig
-from .segmentation import REGION_ID, Segmentation, chain_owners, segment
-from .template import Template
-from .transforms import trs_matrix
+from ..analysis.landmarks import KEYS, analyse, mid_scye_height
+from ..analysis.measure import Measurer
+from ..analysis.rig import SIDES, Rig, find_rig
+from ..analysis.segmentation import REGION_ID, Segmentation, chain_owners, segment
+from ..errors import CrowdError
+from ..mesh import weld_map
+from ..template import Template
+from ..transforms import trs_matrix
 
 # --- the parameter layout -------------------------------------------------------------------
 
@@ -437,7 +437,7 @@ class BodyModel:
         lower of the two; hips (2,) int64 thigh bones (leg ratio).
     crotch_depth: the hip joints' height above the crotch point (at least a tenth of the
         crotch-to-waist rise), metres: the crotch depth multiplier's unit.
-    measurer: the template's Table-1 proxies (`crowd.landmarks.analyse`).
+    measurer: the template's Table-1 proxies (`crowd.analysis.landmarks.analyse`).
     notes: what the template cannot do (a parameter without a bone), for reports.
     """
 
@@ -655,7 +655,7 @@ def _weight_gradients(positions: np.ndarray, triangles: np.ndarray, rep: np.ndar
 
 
 def _proxy_points(m: Measurer, positions: np.ndarray) -> np.ndarray:
-    """(P, 3) the measurer's proxy points on positions (V, 3), as `crowd.measure` defines
+    """(P, 3) the measurer's proxy points on positions (V, 3), as `crowd.analysis.measure` defines
     them."""
     x = positions[m.vertices]
     return x[m.edge_ij[:, 0]] + m.edge_r[:, None] * (x[m.edge_ij[:, 1]] - x[m.edge_ij[:, 0]])
@@ -677,10 +677,10 @@ def _knots(values: list[tuple[str, float]], gap: float, name: str) -> np.ndarray
 def build_model(template: Template, rig: Rig | None = None,
                 segmentation: Segmentation | None = None,
                 measurer: Measurer | None = None) -> BodyModel:
-    """Analyse `template` once for `deform` and `crowd.fit.fit`.
+    """Analyse `template` once for `deform` and `crowd.sizing.fit.fit`.
 
     rig, segmentation, measurer : found with `find_rig`, `segment` and
-        `crowd.landmarks.analyse` when None.
+        `crowd.analysis.landmarks.analyse` when None.
     Raises RigError / LandmarkError from those, and BodyError when the landmarks are not in
     the order the profiles need (a hip slice above the waist, say).
     """
@@ -1362,7 +1362,7 @@ class Bodies:
     inverse_bind : (N, J, 4, 4) float64 its inverse bind matrices (column vectors).
     joint_displacement : (N, M, 3) float64 node moves in bind space (floor shift included).
     joints : (N, J, 3) float64 the skin joints' bind-pose positions on the adapted skeleton
-        (what `crowd.measure.Measurer.measure` takes with the positions).
+        (what `crowd.analysis.measure.Measurer.measure` takes with the positions).
     floor_shift : (N,) float64 metres along up the pelvis moved to keep the feet down.
     leg_ratio : (N,) float64 new / old hip-joint height above the floor (root-motion scale).
     """
@@ -1458,7 +1458,7 @@ def deform(model: BodyModel, params: np.ndarray, normals: bool = True) -> Bodies
 def _normals(jac: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """J - I (N, V, 3, 3), template normals (V, 3) -> unit cof(J) n (N, V, 3) float64.
 
-    The cofactor is `crowd.skinning.cofactor3`'s, applied column by column so that no second
+    The cofactor is `crowd.motion.skinning.cofactor3`'s, applied column by column so that no second
     (N, V, 3, 3) array is made."""
     j = jac + np.eye(3)
     a, b, c = (j[..., :, k] for k in range(3))                 # columns of J, (N, V, 3) each

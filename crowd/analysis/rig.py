@@ -57,8 +57,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import CrowdError
-from .template import Template
+from ..errors import CrowdError
+from ..template import Template
 
 LONG_REACH = 0.15  # fraction of the skeleton's size a limb subtree must reach (fingers do not)
 PARALLEL_DEG = 10.0  # degrees; a bone closer than this to the front uses up as its reference

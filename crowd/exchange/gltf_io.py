@@ -26,11 +26,11 @@ from typing import NamedTuple
 import numpy as np
 
 from crowd import __version__
-from crowd.animation import rest_pose
 from crowd.errors import GltfError
-from crowd.io_util import atomic_write_bytes
+from crowd.exchange.io_util import atomic_write_bytes
 from crowd.mesh import vertex_normals
-from crowd.skinning import cofactor3, global_matrices, local_matrices
+from crowd.motion.animation import rest_pose
+from crowd.motion.skinning import cofactor3, global_matrices, local_matrices
 from crowd.template import INTERPOLATIONS, PATH_WIDTH, PATHS, Channel, Clip, Template
 from crowd.transforms import decompose_trs, from_gltf, to_gltf, transform_points, trs_matrix
 

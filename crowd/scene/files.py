@@ -55,7 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import CrowdError
+from ..errors import CrowdError
 
 SOURCES = ("ansur2", "table2", "template")
 LAYOUTS = ("grid", "random", "paths")
@@ -178,7 +178,7 @@ def _table(path: Path, doc: dict, name: str, required: bool = False) -> _Fields:
 
 
 def _resolve_template(path: Path, f: _Fields, key: str, value: object) -> Path:
-    from .resources import scenes_dir
+    from ..exchange.resources import scenes_dir
 
     if not isinstance(value, str):
         raise f.fail(key, f"expected a file name, got {value!r}")

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .camera import Camera
-from .template import Template
+from ..template import Template
+from ..view.camera import Camera
 
 
 @dataclass
@@ -41,8 +41,8 @@ def pick_clip(template: Template, clip: str | None) -> str | None:
 def render_frame(template: Template, clip: str | None, time: float,
                  size: tuple[int, int], view: str = "three_quarter") -> Frame:
     """Pose `template` with `clip` at `time` seconds and draw it framed in a picture."""
-    from .gpu.offscreen import render_meshes
-    from .skinning import pose_template
+    from ..gpu.offscreen import render_meshes
+    from ..motion.skinning import pose_template
 
     posed = pose_template(template, clip, np.array([time]))
     pos, nrm = posed.positions[0], posed.normals[0]
@@ -56,9 +56,9 @@ def render_template(template: str | Path | None = None, clip: str | None = None,
                     view: str = "three_quarter", out: str | Path = "out/render.png") -> Path:
     """Load (or take the default mannequin), render, write the PNG atomically; returns its
     path."""
-    from . import gltf_io
-    from .png import write_png
-    from .resources import default_template_path
+    from ..exchange import gltf_io
+    from ..exchange.png import write_png
+    from ..exchange.resources import default_template_path
 
     path = Path(template) if template is not None else default_template_path("female")
     tpl = gltf_io.load(path)
@@ -70,11 +70,11 @@ def render_scene(scene: str | Path, instances: int | None = None, time: float = 
                  size: tuple[int, int] = (1280, 720), out: str | Path = "out/crowd.png"
                  ) -> tuple[Path, int]:
     """Render a scene's crowd at `time` on the GPU passes; returns (PNG path, people drawn)."""
-    from . import gltf_io
-    from .crowdscene import build_groups, scene_camera
-    from .gpu.crowd_gpu import CrowdGPU, render_frame
-    from .png import write_png
-    from .scene import load_scene
+    from ..exchange import gltf_io
+    from ..exchange.png import write_png
+    from ..gpu.passes import CrowdGPU, render_frame
+    from ..scene.files import load_scene
+    from ..scene.people import build_groups, scene_camera
 
     sc = load_scene(scene)
     templates = {sex: gltf_io.load(path) for sex, path in sc.templates.items()}

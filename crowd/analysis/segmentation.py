@@ -49,10 +49,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .mesh import weld_map
+from ..mesh import weld_map
+from ..template import Template
+from ..transforms import quat_from_axis_angle, quat_to_matrix
 from .rig import SIDES, Rig, find_rig
-from .template import Template
-from .transforms import quat_from_axis_angle, quat_to_matrix
 
 SEGMENTS = ("head", "neck", "chest", "abdomen", "pelvis",
             "upper_arm_l", "forearm_l", "hand_l", "upper_arm_r", "forearm_r", "hand_r",
@@ -335,8 +335,8 @@ def picture(template: Template, seg: Segmentation, rig: Rig,
     The bind pose is drawn in the body's own axes (Rig.body_frame), so a template that is
     Z-up, faces +X or stands off the origin is shown upright and facing the camera.
     """
-    from .camera import Camera
-    from .gpu.offscreen import render_meshes  # GL only here: the analysis above is numpy
+    from ..gpu.offscreen import render_meshes  # GL only here: the analysis above is numpy
+    from ..view.camera import Camera
 
     frame = rig.body_frame()
     centre = template.positions.astype(np.float64).mean(axis=0)

@@ -19,9 +19,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .crowdpose import Crowd, bake_clips, crowd_palette
-from .skinning import linear_blend_skin
-from .template import Template
+from ..motion.pose import Crowd, bake_clips, crowd_palette
+from ..motion.skinning import linear_blend_skin
+from ..template import Template
 
 CHECK_PEOPLE = 16     # people whose GPU vertices are compared with numpy at each N
 CPU_PEOPLE = 8        # people skinned per CPU-reference timing run
@@ -90,7 +90,7 @@ def random_bodies(model, crowd: Crowd, rng: np.random.Generator
                   ) -> tuple[np.ndarray, np.ndarray]:
     """Give the crowd bodies of random sizes (multipliers ~ lognormal, 5% SD); returns their
     parameters (N, P) and deformation coefficient rows (N, C)."""
-    from .body import PARAMS, adapt_skeleton, coefficients
+    from ..sizing.body import PARAMS, adapt_skeleton, coefficients
 
     params = np.exp(rng.normal(0.0, 0.05, (len(crowd), len(PARAMS))))
     trans, ibm, _, _, ratio = adapt_skeleton(model, params)
@@ -107,11 +107,11 @@ def run_bench(template: Template, sizes: list[int], size: tuple[int, int] = (640
     skin pass only skins the template."""
     import moderngl
 
-    from .body import build_model, deform
-    from .camera import Camera, look_at, perspective
-    from .gpu import context
-    from .gpu.crowd_gpu import CrowdGPU, _frame_targets, draw_floor
-    from .gpu.offscreen import BACKGROUND
+    from ..gpu import context
+    from ..gpu.offscreen import BACKGROUND
+    from ..gpu.passes import CrowdGPU, _frame_targets, draw_floor
+    from ..sizing.body import build_model, deform
+    from ..view.camera import Camera, look_at, perspective
 
     ctx = context.headless()
     renderer = context.renderer_name(ctx)

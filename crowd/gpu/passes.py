@@ -18,10 +18,10 @@ from dataclasses import dataclass
 import moderngl
 import numpy as np
 
-from .. import culling, lod
-from ..camera import Camera
-from ..crowdpose import BakedClips, Crowd
+from ..motion.pose import BakedClips, Crowd
 from ..template import Template
+from ..view import culling, lod
+from ..view.camera import Camera
 from . import context, layout, shaders
 from .offscreen import BACKGROUND, SAMPLES
 
@@ -58,7 +58,7 @@ class CrowdGPU:
     def __init__(self, template: Template, baked: BakedClips,
                  ctx: moderngl.Context | None = None, max_block_bytes: int | None = None,
                  model=None):
-        """model : a crowd.body.BodyModel of the template, to give every person its own body
+        """model : a crowd.sizing.body.BodyModel of the template, to give every person its own body
         (set_crowd then takes each person's adapted skeleton and coefficient row); None
         draws everyone with the template's body."""
         self.ctx = ctx or context.headless()
@@ -165,7 +165,7 @@ class CrowdGPU:
 
         With a body model: crowd carries each person's adapted skeleton (node_delta,
         root_scale, inverse_bind) and coefficients (N, C) are their deformation rows
-        (crowd.body.coefficients)."""
+        (crowd.sizing.body.coefficients)."""
         n = len(crowd)
         if (self.model is not None) != crowd.has_bodies or \
                 (self.model is not None) != (coefficients is not None):
@@ -352,7 +352,7 @@ class CrowdGPU:
 
 
 def deform_defines(model) -> dict[str, int]:
-    """The coefficient layout of a crowd.body model as defines for common/deform.glsl."""
+    """The coefficient layout of a crowd.sizing.body model as defines for common/deform.glsl."""
     lay = model.layout
     return {"COEF_ROOT": lay.root.start, "COEF_K": lay.k.start,
             "COEF_RADIAL": lay.radial.start, "COEF_HEAD": lay.head,
@@ -364,9 +364,9 @@ def deform_defines(model) -> dict[str, int]:
 
 
 def pack_deform_vertices(model) -> tuple[np.ndarray, np.ndarray]:
-    """The body-independent deformation terms of every template vertex (crowd.body's
+    """The body-independent deformation terms of every template vertex (crowd.sizing.body's
     vertex_terms) as DeformVertex records, and the DeformBone table."""
-    from ..body import LENGTH_CHAINS, vertex_terms
+    from ..sizing.body import LENGTH_CHAINS, vertex_terms
 
     b = model.bone_joint.shape[0]
     if b > layout.MAX_DEFORM_BONES or len(LENGTH_CHAINS) != layout.LENGTH_CHAIN_COUNT:
@@ -420,7 +420,7 @@ def tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def template_basis(ctx: moderngl.Context, model, max_block: int
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """The sparse deformation basis of a crowd.body model: BasisVertex records (V,) and the
+    """The sparse deformation basis of a crowd.sizing.body model: BasisVertex records (V,) and the
     BasisTerm records they point at, evaluated on the GPU by deform_basis.comp (the closed
     form, one unit coefficient at a time) and kept where a coefficient moves the vertex or
     its tangents at all. Cached on the model: it depends on nothing else."""
@@ -489,7 +489,7 @@ def template_basis(ctx: moderngl.Context, model, max_block: int
 def chain_ranges(model) -> dict[str, object]:
     """Uniforms of common/deform.glsl: each length chain's range in the sorted bone table,
     and the girdle copies' range (see pack_deform_vertices)."""
-    from ..body import LENGTH_CHAINS
+    from ..sizing.body import LENGTH_CHAINS
 
     count = [int((model.bone_chain == c).sum()) for c in range(len(LENGTH_CHAINS))]
     first = list(np.concatenate([[0], np.cumsum(count)[:-1]]).astype(int))

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .errors import CrowdError
+from ..errors import CrowdError
 
-_PACKAGE = Path(__file__).resolve().parent
+_PACKAGE = Path(__file__).resolve().parents[1]  # crowd/, this file being crowd/exchange/
 
 
 def _find(name: str) -> Path:

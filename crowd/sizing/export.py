@@ -2,7 +2,7 @@
 
 `avatar(model, params)` builds the Template of one deformed body: the deformed bind-pose
 vertices and normals, the template's triangles and skin weights, the adapted skeleton (node
-rest translations and inverse bind matrices, `crowd.body.adapt_skeleton`) and the template's
+rest translations and inverse bind matrices, `crowd.sizing.body.adapt_skeleton`) and the template's
 clips with their translation channels adapted, so any glTF viewer plays the template's own
 joint rotations on the new body.
 
@@ -15,7 +15,7 @@ stays put. Other nodes' translation channels keep their animated offsets from th
 translation. `stance_slide` measures what is left of the skating.
 
 `write_avatar` is `crowd fit`: targets in, .glb and a JSON report out, every achieved value
-measured by a fresh analysis of the file as written (`crowd.landmarks.analyse`, as `crowd
+measured by a fresh analysis of the file as written (`crowd.analysis.landmarks.analyse`, as `crowd
 measure` does it).
 """
 
@@ -27,8 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import gltf_io
-from .animation import sample_clip
+from ..analysis.landmarks import KEYS, analyse
+from ..errors import CrowdError
+from ..exchange import gltf_io
+from ..exchange.io_util import atomic_write_text
+from ..motion.animation import sample_clip
+from ..motion.skinning import global_matrices, joint_palette, linear_blend_skin, local_matrices
+from ..template import Channel, Clip, Template
 from .anthropometry import (
     SEXES,
     TERMS,
@@ -40,12 +45,7 @@ from .anthropometry import (
     template_targets,
 )
 from .body import PARAMS, BodyModel, build_model, deform
-from .errors import CrowdError
 from .fit import ACCURACY_MM, KEY_ID, Fit, FitError, fit
-from .io_util import atomic_write_text
-from .landmarks import KEYS, analyse
-from .skinning import global_matrices, joint_palette, linear_blend_skin, local_matrices
-from .template import Channel, Clip, Template
 
 CONTACT_MM = 8.0     # a foot is planted while its sole is within this of its lowest height
 SOLE_MM = 10.0       # sole vertices: the foot's vertices within this of its lowest point
@@ -114,7 +114,7 @@ def avatar(model: BodyModel, params: np.ndarray, name: str | None = None,
            root_motion: bool = True) -> Template:
     """One deformed, rigged and animated body as a Template (float32 arrays, as glTF keeps).
 
-    params : (P,) multipliers in `crowd.body.PARAMS` order.
+    params : (P,) multipliers in `crowd.sizing.body.PARAMS` order.
     root_motion : scale the root's translation channels by the leg ratio (see the module
         docstring); False only to measure what that buys.
     """
@@ -244,7 +244,7 @@ class Request:
     """People's measurements to fit, as read from a targets spec (`read_request`).
 
     values : {key: (N,) mm}; terms : 'survey' | 'template', the terms of its relative keys
-        (`crowd.anthropometry.relative_keys`); sex : (N,) 'female' | 'male' per person, or
+        (`crowd.sizing.anthropometry.relative_keys`); sex : (N,) 'female' | 'male' per person, or
         None for the template's own; ids : (N,) names for the people (file names of a batch).
     """
 

@@ -1,6 +1,6 @@
 """From a Scene to the people in it: who is which sex, where they stand, what they play, what
 colour they wear. Everything follows from the scene's seed. Pure numpy; the GPU side is
-`crowd.gpu.crowd_gpu`.
+`crowd.gpu.passes`.
 """
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import Camera, look_at, perspective
-from .crowdpose import BakedClips, Crowd, bake_clips
-from .scene import SLOT, Scene, SceneError, place_people
-from .template import Template
+from ..motion.pose import BakedClips, Crowd, bake_clips
+from ..template import Template
+from ..view.camera import Camera, look_at, perspective
+from .files import SLOT, Scene, SceneError, place_people
 
 
 @dataclass
@@ -36,7 +36,7 @@ class Group:
     measurements: dict[str, np.ndarray] | None = None
     percentiles: dict[str, np.ndarray] | None = None
     survey_mm: dict[str, np.ndarray] | None = None
-    model: object = None          # crowd.body.BodyModel when people have their own bodies
+    model: object = None          # crowd.sizing.body.BodyModel when people have their own bodies
     coefficients: np.ndarray | None = None  # (n, C) their deformation rows
 
 
@@ -151,7 +151,8 @@ def give_bodies(group: Group, source: str, seed: int, log=print) -> None:
     bodies: adapted skeletons on the crowd, coefficient rows, measurements and percentiles."""
     import time
 
-    from .anthropometry import (
+    from ..analysis.landmarks import KEYS
+    from ..sizing.anthropometry import (
         EXTRA_COLUMNS,
         from_template,
         load_models,
@@ -161,9 +162,8 @@ def give_bodies(group: Group, source: str, seed: int, log=print) -> None:
         survey_means,
         to_template,
     )
-    from .body import adapt_skeleton, build_model, coefficients
-    from .fit import fit
-    from .landmarks import KEYS
+    from ..sizing.body import adapt_skeleton, build_model, coefficients
+    from ..sizing.fit import fit
 
     n = len(group.crowd)
     t0 = time.perf_counter()

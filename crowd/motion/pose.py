@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..template import Template
+from ..transforms import quat_from_axis_angle, trs_matrix
 from .animation import sample_clip
-from .template import Template
-from .transforms import quat_from_axis_angle, trs_matrix
 
 BAKE_RATE = 60.0  # frames per second of a baked clip (rounded up so frames divide the clip)
 STILL_STRIDE = 1e-4  # m: a clip whose root gains less than this per loop stays in place
@@ -116,7 +116,7 @@ class Crowd:
     heading : (N,) rad about +Y (0: facing +Z).
     lane_length : (N,) m; > 0 wraps the root's forward travel into [0, lane_length).
     node_delta : (N, M, 3) m, each body's adapted node rest translations minus the template's
-        (crowd.body's adapted skeleton); root_scale : (N,) its root-motion scale (leg ratio);
+        (crowd.sizing.body's adapted skeleton); root_scale : (N,) its root-motion scale (leg ratio);
         inverse_bind : (N, J, 4, 4) its inverse bind matrices. None: the template's body.
     """
 

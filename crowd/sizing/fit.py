@@ -1,11 +1,12 @@
 """Body parameters from target measurements (paper §3.5.2), vectorised over N bodies.
 
-`fit(template, targets)` finds, for each of N bodies, the 21 multipliers of `crowd.body.PARAMS`
-whose deformed body measures the targets. Like the paper it works on the proxies only: it
+`fit(template, targets)` finds, for each of N bodies, the 21 multipliers of
+`crowd.sizing.body.PARAMS` whose deformed body measures the targets. Like the paper it works on the
+proxies only: it
 deforms just the template vertices the measurer reads (`Measurer.vertices`) and the joints of
-the adapted skeleton, in closed form (`crowd.body.joint_basis`), never a whole mesh; but it
-measures them with the measurer's rules evaluated on each body (`crowd.measure`), so what it
-reaches is what a fresh analysis of the written avatar finds. Keys left out of the targets
+the adapted skeleton, in closed form (`crowd.sizing.body.joint_basis`), never a whole mesh; but it
+measures them with the measurer's rules evaluated on each body (`crowd.analysis.measure`), so what
+it reaches is what a fresh analysis of the written avatar finds. Keys left out of the targets
 are aimed at `predicted` (the survey's prediction given the targets, softly: they give way to
 the requested keys) or, without one, held at the template's own values.
 
@@ -41,7 +42,7 @@ rise (waist_height - inside_leg), and on these mannequins the front one stays so
 longer still, as it crosses the belly (flat at the belly's bound) and the front of the seat
 between the legs. ANSUR II's crotch point is not that lowest point: its front crotch length
 is shorter than the rise for 5.1% of the men and 0.6% of the women. As the templates get them
-(`crowd.anthropometry.to_template`, which keeps each person's rise and scales what the belly
+(`crowd.sizing.anthropometry.to_template`, which keeps each person's rise and scales what the belly
 and seat add to it), a few of ANSUR II's men still ask for a front curve shorter than the
 rise, which fit() refuses as contradictory without best_effort, and some more for one too
 close to it. The waist is the skeleton's (27% of the way from the hip joints to the neck
@@ -60,18 +61,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .body import (
-    KEY_PARAM,
-    PARAM_ID,
-    PARAMS,
-    BodyModel,
-    build_model,
-    coefficients,
-    joint_basis,
-)
-from .errors import CrowdError
-from .landmarks import KEYS
-from .template import Template
+from ..analysis.landmarks import KEYS
+from ..errors import CrowdError
+from ..template import Template
+from .body import KEY_PARAM, PARAM_ID, PARAMS, BodyModel, build_model, coefficients, joint_basis
 
 MULTIPLIER_RANGE = (0.1, 10.0)  # §3.5.2: "the multiplier value varies between [0.1, 10]"
 # Bones are kept between half and twice their length: a bone the targets would shrink to a
@@ -79,12 +72,12 @@ MULTIPLIER_RANGE = (0.1, 10.0)  # §3.5.2: "the multiplier value varies between 
 # needs it; its key is then reported as unreachable.
 LENGTH_RANGE = (0.5, 2.0)
 # The crotch depth (the hip joints' height above the crotch, which with the skeleton's waist
-# sets the crotch-to-waist rise; `crowd.body.CROTCH_CLIMB`) from half the template's below
+# sets the crotch-to-waist rise; `crowd.sizing.body.CROTCH_CLIMB`) from half the template's below
 # the crotch to three times as high above it: ANSUR II's (trochanterion - 12 mm - crotch
 # height) are 51 +- 16 mm (women) and 43 +- 19 mm (men), and the skeleton's estimate of the
 # omphalion is 19-21 mm (SD) off the survey's.
 CROTCH_DEPTH_RANGE = (0.25, 2.0)
-# The belly depth scales the seat between the legs too (crowd.body's lower-torso profile): at
+# The belly depth scales the seat between the legs too (crowd.sizing.body's lower-torso profile): at
 # 0.1 the seat's edges across the depth shrink to 0.09 of their length; 0.15 keeps them longer.
 BELLY_RANGE = (0.15, 10.0)
 ACCURACY_MM = 1.0    # a fit is accepted when every key is this close to its target
@@ -136,7 +129,7 @@ class FitError(CrowdError, ValueError):
 class Fit:
     """The fitted bodies.
 
-    params : (N, P) float64 multipliers in `crowd.body.PARAMS` order.
+    params : (N, P) float64 multipliers in `crowd.sizing.body.PARAMS` order.
     target : (N, 21) float64 mm, the targets (where not requested, the predicted values or the
         template's).
     achieved : (N, 21) float64 mm measured on the fitted bodies, by the measurer's rules.
@@ -612,11 +605,11 @@ def fit(template_or_model: Template | BodyModel, targets: Mapping[str, object],
         predicted: Mapping[str, object] | None = None) -> Fit:
     """Body parameters whose deformed bodies measure `targets`.
 
-    template_or_model : a Template (analysed here with `crowd.body.build_model`) or a
+    template_or_model : a Template (analysed here with `crowd.sizing.body.build_model`) or a
         BodyModel (reuse it when fitting many times).
-    targets : {key: mm} or {key: (N,) mm}, any subset of `crowd.landmarks.KEYS`.
+    targets : {key: mm} or {key: (N,) mm}, any subset of `crowd.analysis.landmarks.KEYS`.
     predicted : {key: mm or (N,) mm} for keys not in targets: what the body should measure
-        there where it can (`crowd.anthropometry.template_targets`: the survey's prediction
+        there where it can (`crowd.sizing.anthropometry.template_targets`: the survey's prediction
         given the targets). Keys in neither are held at the template's values. Such keys
         give way to the requested ones (SOFT_WEIGHT) and never refuse a fit: a body that
         misses one is still converged.

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .template import Channel, Clip, Template
-from .transforms import quat_normalize, quat_slerp
+from ..template import Channel, Clip, Template
+from ..transforms import quat_normalize, quat_slerp
 
 
 @dataclass

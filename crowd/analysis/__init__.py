@@ -1,0 +1,1 @@
+"""What a template is: joint roles, segments, the canonical posture and the 21 measurements."""

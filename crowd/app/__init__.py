@@ -1,0 +1,1 @@
+"""The command line, the demo window, offscreen rendering, benchmarks and pictures."""

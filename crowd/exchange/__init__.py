@@ -1,0 +1,1 @@
+"""Files in and out: glTF, PNG, atomic writes, the shipped resources."""

@@ -1,0 +1,1 @@
+"""The default templates: our own procedural, skinned and animated mannequins."""

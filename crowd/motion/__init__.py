@@ -1,0 +1,1 @@
+"""Animation and skinning on the CPU: the numpy references of pose.comp and skin.comp."""

@@ -1,0 +1,1 @@
+"""Cameras, culling, levels of detail and picking: the numpy twins of cull.comp."""
