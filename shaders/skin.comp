@@ -20,9 +20,9 @@ layout(std430, binding = BINDING_OUT_POSITIONS) writeonly buffer OutP { vec4 out
 layout(std430, binding = BINDING_OUT_NORMALS) writeonly buffer OutN { vec4 out_normals[]; };
 
 #ifdef USE_DEFORM
-// The body's size deformation before skinning: its coefficient row (crowd.body.coefficients)
+// The body's size deformation before skinning: its coefficient row (crowd.sizing.body.coefficients)
 // times the template's sparse basis (crowd.gpu.layout's BasisVertex / BasisTerm). Twin:
-// crowd.body.deform (coefficients @ basis, normals through cof(J)).
+// crowd.sizing.body.deform (coefficients @ basis, normals through cof(J)).
 layout(std430, binding = BINDING_BASIS_VERTICES) readonly buffer BasisVertices {
     BasisVertex basis_vertices[];
 };

@@ -62,9 +62,10 @@ def cmd_segment(args: argparse.Namespace) -> int:
     import json
 
     from ..analysis.rig import find_rig
-    from ..analysis.segmentation import picture, segment
+    from ..analysis.segmentation import segment
     from ..exchange import gltf_io
     from ..exchange.png import write_png
+    from .pictures import segment_picture
 
     tpl = gltf_io.load(args.template)
     rig = find_rig(tpl, args.roles)
@@ -73,7 +74,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
     for note in rig.notes:
         print(f"crowd segment: note: {note}", file=sys.stderr)
     if args.out:
-        out = write_png(args.out, picture(tpl, seg, rig, args.size))
+        out = write_png(args.out, segment_picture(tpl, seg, rig, args.size))
         # With --json, stdout carries only the JSON document.
         print(f"wrote {out}", file=sys.stderr if args.json else sys.stdout)
     if args.json:
