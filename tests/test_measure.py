@@ -21,6 +21,7 @@ from rig_changes import SERIES, t_pose
 from scipy.spatial import ConvexHull
 
 from crowd.analysis import landmarks, measure, posture
+from crowd.analysis.hull import HULL_ULPS, convex_hull_perimeter, plane_coordinates
 from crowd.analysis.landmarks import (
     ACROMION_ABOVE_SHOULDER,
     ACROMION_OUTSIDE_SHOULDER,
@@ -30,14 +31,7 @@ from crowd.analysis.landmarks import (
     analyse,
     section,
 )
-from crowd.analysis.measure import (
-    Band,
-    Girth,
-    MeasureError,
-    convex_hull_perimeter,
-    loop_girth,
-    plane_coordinates,
-)
+from crowd.analysis.measure import Band, Girth, MeasureError, loop_girth
 from crowd.analysis.posture import canonical_posture
 from crowd.analysis.rig import find_rig
 from crowd.app.cli import main
@@ -221,7 +215,7 @@ def _assert_hints_hold_hulls(m, bodies: np.ndarray, hulls: dict[int, np.ndarray]
     within the hull's own tolerance (HULL_ULPS of the slice's size in the body's precision,
     which a point that barely bulges past a chord may cost: in float32, 3 µm)."""
     rings = {p.ring: m.keys[k] for k, p in enumerate(m.programs) if isinstance(p, Girth)}
-    ulps = 1e-12 if bodies.dtype == np.float64 else float(measure.HULL_ULPS
+    ulps = 1e-12 if bodies.dtype == np.float64 else float(HULL_ULPS
                                                          * np.finfo(np.float32).eps)
     for body, n in zip(bodies, range(len(bodies)), strict=True):
         slices = _girth_slices(m, body)

@@ -86,6 +86,7 @@ import numpy as np
 from ..errors import CrowdError
 from ..mesh import weld_map
 from ..template import Template
+from .hull import hull_perimeter_xy, plane_coordinates
 from .measure import (
     Band,
     Curve,
@@ -98,8 +99,6 @@ from .measure import (
     Plane,
     Ring,
     Sum,
-    hull_perimeter_xy,
-    plane_coordinates,
 )
 from .posture import Posture, canonical_posture
 from .rig import Rig, find_rig
