@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import CrowdError
+from .catalogue import Landmark
 from .hull import hull_perimeter_xy, next_row, plane_coordinates, row_sum
 from .posture import FRAME_ROLES, SIDES, arm_angle, body_axes, turn
 
@@ -114,39 +115,6 @@ def _point_major(x: np.ndarray, dtype) -> np.ndarray:
 
 
 # --- the landmarks' measuring programs ---------------------------------------------------
-
-@dataclass(frozen=True)
-class Landmark:
-    """One measurement of the paper's Table 1.
-
-    key : stable snake_case name (`waist_girth`).
-    paper_id : its row in Table 1 (1..21; the paper uses the body's right side).
-    kind : Table 1's type: 'G' girth, 'OG' open girth, 'L' length.
-    ansur2 : the ANSUR II variable it corresponds to, or a difference of two
-        ('crotchlengthomphalion - crotchlengthposterioromphalion'); None where ANSUR II has no
-        counterpart.
-    table2 : the ANSUR (1988) measurement number Table 2 gives, as printed ('119-73').
-    definition : how it is measured here, in one line.
-    relative : the landmark measures what `ansur2` is, but not as ANSUR measured it, by an
-        amount the mesh cannot tell (`crowd.analysis.landmarks`): survey values become a template's
-        targets as ratios to the survey's mean (the crotch curves: of their excess over the
-        rise; `crowd.sizing.anthropometry.to_template`).
-    """
-
-    key: str
-    paper_id: int
-    kind: str
-    ansur2: str | None
-    table2: str
-    definition: str
-    relative: bool = False
-
-    def ansur2_variables(self) -> tuple[str, ...]:
-        """The ANSUR II column names `ansur2` uses (none, one, or two for a difference)."""
-        if self.ansur2 is None:
-            return ()
-        return tuple(part.strip() for part in self.ansur2.split(" - "))
-
 
 @dataclass(frozen=True)
 class Level:

@@ -151,7 +151,7 @@ def give_bodies(group: Group, source: str, seed: int, log=print) -> None:
     bodies: adapted skeletons on the crowd, coefficient rows, measurements and percentiles."""
     import time
 
-    from ..analysis.landmarks import KEYS
+    from ..analysis.catalogue import KEYS
     from ..sizing.anthropometry import (
         EXTRA_COLUMNS,
         from_template,

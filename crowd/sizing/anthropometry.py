@@ -38,6 +38,7 @@ from statistics import NormalDist
 
 import numpy as np
 
+from ..analysis.catalogue import KEYS, LANDMARKS
 from ..errors import CrowdError
 
 SEXES = ("female", "male")
@@ -154,7 +155,6 @@ def survey_means(sex: str, source: str = "ansur2") -> dict[str, float]:
 
 def relative_keys() -> set[str]:
     """The keys `to_template` maps (`Landmark.relative`)."""
-    from ..analysis.landmarks import LANDMARKS
 
     return {lm.key for lm in LANDMARKS if lm.relative}
 
@@ -229,7 +229,6 @@ def _scaled(v, factor: float):
 
 def ansur_expression(key: str) -> str | None:
     """The ANSUR II variable (or 'a - b') behind a key, from crowd.analysis.landmarks."""
-    from ..analysis.landmarks import LANDMARKS
 
     for lm in LANDMARKS:
         if lm.key == key:
@@ -240,7 +239,6 @@ def ansur_expression(key: str) -> str | None:
 def survey_keys(survey: Survey, weight: bool = True) -> dict[str, np.ndarray]:
     """Every key with an ANSUR II counterpart -> (n,) mm (a difference of two columns where
     the landmark says so), plus weight_kg unless not `weight`."""
-    from ..analysis.landmarks import KEYS
 
     out = {}
     for key in KEYS:
@@ -592,7 +590,6 @@ def read_people_csv(path: str | Path) -> tuple[list[str], np.ndarray, dict[str, 
     """A `crowd sample` CSV (or any with a header of person, sex and measurement keys, one
     person a row, mm): (ids (N,), sex (N,) str, {key: (N,) mm}); columns that are no key
     (weight_kg) are left out. PopulationError naming the file, row and column otherwise."""
-    from ..analysis.landmarks import KEYS
 
     path = Path(path)
     try:

@@ -61,7 +61,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..analysis.landmarks import KEYS
+from ..analysis.catalogue import KEYS
 from ..errors import CrowdError
 from ..template import Template
 from .body import KEY_PARAM, PARAM_ID, PARAMS, BodyModel, build_model, coefficients, joint_basis
