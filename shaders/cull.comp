@@ -3,7 +3,7 @@
 // as posed, radius: the template's reach from that joint, valid in any pose of rigid bones)
 // is tested against the six frustum planes; the person's indirect draw command gets one
 // instance when any part of the sphere is inside, none otherwise. The sphere's size on screen
-// picks the level of detail (its index range). Twins: crowd/culling.py, crowd/lod.py.
+// picks the level of detail (its index range). Twins: crowd/view/culling.py, crowd/view/lod.py.
 
 #ifndef LOD_MAX
 #error "LOD_MAX (the most levels of detail) must be defined"

@@ -1,7 +1,7 @@
 #version 430
 // The size deformation's basis: one invocation per (template vertex, coefficient). Each row
 // of `coef` is a unit vector, so the closed form of common/deform.glsl gives the vertex's
-// displacement a_k and Jacobian part B_k for coefficient k (crowd/body.py's BodyModel.basis,
+// displacement a_k and Jacobian part B_k for coefficient k (crowd/sizing/body.py's BodyModel.basis,
 // in float32). Run once per template; the skin pass reads the result sparsely.
 
 layout(local_size_x = 64) in;

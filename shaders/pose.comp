@@ -2,7 +2,7 @@
 // Pose pass: one invocation per person. Samples its clip at its own time from the baked
 // frames, runs forward kinematics down the node list (parents come first) and writes the
 // skinning palette: placement * world[joint] * inverse_bind, as its top PALETTE_ROWS rows
-// (crowd.gpu.layout). Twin: crowd/crowdpose.py.
+// (crowd.gpu.layout). Twin: crowd/motion/pose.py.
 // Per-person buffers are bound as the range of this dispatch's people (storage blocks are
 // limited in size), so person indices here are relative to it.
 

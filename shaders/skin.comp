@@ -80,7 +80,7 @@ void main() {
         if (person >= u_count) break;
         // Linear blend skinning with the blended affine rows r0, r1, r2. Normals through the
         // cofactor of the blended 3x3 (right for scaled blends too). Twin:
-        // crowd/skinning.py linear_blend_skin.
+        // crowd/motion/skinning.py linear_blend_skin.
         uint b = person * u_joints * uint(PALETTE_ROWS);
         vec4 r0 = w.x * palette[b + j.x] + w.y * palette[b + j.y]
                 + w.z * palette[b + j.z] + w.w * palette[b + j.w];

@@ -1,4 +1,4 @@
-// The size deformation of one template vertex for one body: crowd/body.py's `_evaluate`,
+// The size deformation of one template vertex for one body: crowd/sizing/body.py's `_evaluate`,
 // term by term (its module docstring has the math). The body-independent terms come
 // precomputed per vertex (DeformVertex); the body is its coefficient row (crowd.sizing.body.Layout),
 // read from `coef` starting at `base`. Returns the displacement and J - I.
