@@ -23,7 +23,10 @@ def to_gltf(m: np.ndarray) -> np.ndarray:
     return np.swapaxes(m, -1, -2).reshape(*m.shape[:-2], 16)
 
 
-to_gl = to_gltf  # GLSL mat4 memory order is the same column-major order as glTF.
+def to_gl(m: np.ndarray) -> np.ndarray:
+    """Column-vector matrices (..., 4, 4) -> (..., 16) float32 in GLSL's mat4 memory order
+    (column-major, as glTF's): what every uniform and storage buffer of matrices is given."""
+    return np.ascontiguousarray(to_gltf(m), dtype=np.float32)
 
 
 def quat_normalize(q: np.ndarray) -> np.ndarray:

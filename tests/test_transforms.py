@@ -79,3 +79,16 @@ def test_shapes_broadcast(shape):
     q = tf.quat_normalize(RNG.normal(size=shape[:-1] + (4,)) if len(shape) > 1
                           else RNG.normal(size=4))
     assert tf.quat_to_matrix(q).shape == q.shape[:-1] + (3, 3)
+
+
+def test_to_gl_is_glsl_column_major_float32():
+    """A translation lands in elements 12-14 of GLSL's mat4 memory, as glTF stores it."""
+    from crowd.transforms import to_gl
+
+    m = np.eye(4)
+    m[:3, 3] = (1.0, 2.0, 3.0)
+    m[0, 1] = 5.0                          # row 0, column 1: element 4 in column-major order
+    flat = to_gl(np.stack([m, np.eye(4)]))
+    assert flat.dtype == np.float32 and flat.shape == (2, 16) and flat.flags.c_contiguous
+    np.testing.assert_array_equal(flat[0, 12:15], [1.0, 2.0, 3.0])
+    assert flat[0, 4] == 5.0 and flat[0, 1] == 0.0

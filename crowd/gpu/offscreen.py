@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import moderngl
 import numpy as np
 
+from ..transforms import to_gl
 from ..view.camera import Camera
 from . import context, shaders
 
@@ -57,7 +58,7 @@ def render_meshes(positions: np.ndarray, normals: np.ndarray, triangles: np.ndar
     interleaved = np.concatenate([pos, nrm, col], axis=-1).reshape(-1, 9)
 
     prog = shaders.program(ctx, "mesh.vert", "mesh.frag")
-    prog["u_view_proj"].write(camera.view_proj.T.astype(np.float32).tobytes())
+    prog["u_view_proj"].write(to_gl(camera.view_proj).tobytes())
     prog["u_eye"].value = tuple(float(x) for x in camera.eye)
     w, h = camera.width, camera.height
     vbo = ctx.buffer(interleaved.tobytes())

@@ -20,6 +20,7 @@ import numpy as np
 
 from ..motion.pose import BakedClips, Crowd
 from ..template import Template
+from ..transforms import to_gl
 from ..view import culling, lod
 from ..view.camera import Camera
 from . import context, layout, shaders
@@ -123,7 +124,7 @@ class CrowdGPU:
         nodes = np.zeros((max(self.num_nodes, self.num_joints), 4), np.int32)
         nodes[:self.num_nodes, 0] = t.node_parents
         nodes[:self.num_joints, 1] = t.skin_joints
-        ibm = np.ascontiguousarray(np.swapaxes(t.inverse_bind, -1, -2))  # GLSL column-major
+        ibm = to_gl(t.inverse_bind)
         static = [("VERTICES", v), ("CLIP_FRAMES", frames), ("CLIPS", clips), ("NODES", nodes),
                   ("INVERSE_BIND", ibm)]
         if self.model is not None:
@@ -201,8 +202,7 @@ class CrowdGPU:
             coef[:, :coefficients.shape[1]] = coefficients
             delta = np.zeros((n, self.num_nodes, 4), np.float32)
             delta[..., :3] = crowd.node_delta
-            ibm = np.ascontiguousarray(np.swapaxes(np.asarray(crowd.inverse_bind, np.float32),
-                                                   -1, -2))  # GLSL column-major
+            ibm = to_gl(crowd.inverse_bind)
             self._bodies = {"COEFFICIENTS": self.ctx.buffer(coef.tobytes()),
                             "BODY_NODES": self.ctx.buffer(delta.tobytes()),
                             "BODY_INVERSE_BIND": self.ctx.buffer(ibm.tobytes())}
@@ -302,7 +302,7 @@ class CrowdGPU:
         """Draw every person's command into the bound framebuffer (one indirect multi-draw;
         culled people have no instance and cost nothing)."""
         prog = self.draw_prog
-        prog["u_view_proj"].write(camera.view_proj.T.astype(np.float32).tobytes())
+        prog["u_view_proj"].write(to_gl(camera.view_proj).tobytes())
         prog["u_eye"].value = tuple(float(x) for x in camera.eye)
         prog["u_vertex_colors"].value = self.use_vertex_colors
         prog["u_stride"].value = self.stride
@@ -505,7 +505,7 @@ def pixels_per_radian(camera: Camera) -> float:
 def draw_floor(ctx: moderngl.Context, camera: Camera, centre: np.ndarray, half: float) -> None:
     """A square of floor at y = 0 (side 2 * half m around centre's xz), fading with distance."""
     prog = shaders.program(ctx, "floor.vert", "floor.frag")
-    prog["u_view_proj"].write(camera.view_proj.T.astype(np.float32).tobytes())
+    prog["u_view_proj"].write(to_gl(camera.view_proj).tobytes())
     prog["u_eye"].value = tuple(float(x) for x in camera.eye)
     prog["u_centre"].value = (float(centre[0]), float(centre[2]))
     prog["u_half"].value = float(half)
