@@ -9,15 +9,9 @@
 #error "LOD_MAX (the most levels of detail) must be defined"
 #endif
 
-layout(local_size_x = 64) in;
+layout(local_size_x = POSE_GROUP) in;
 
-struct DrawCommand {
-    uint count;
-    uint instance_count;
-    uint first_index;
-    int base_vertex;
-    uint base_instance;
-};
+#include "generated/layout.glsl"
 
 // PALETTE_ROWS rows of each joint's affine matrix (crowd.gpu.layout).
 layout(std430, binding = BINDING_PALETTE) readonly buffer Palette { vec4 palette[]; };

@@ -4,7 +4,7 @@
 // displacement a_k and Jacobian part B_k for coefficient k (crowd/sizing/body.py's BodyModel.basis,
 // in float32). Run once per template; the skin pass reads the result sparsely.
 
-layout(local_size_x = 64) in;
+layout(local_size_x = SKIN_GROUP) in;
 
 #include "generated/layout.glsl"
 

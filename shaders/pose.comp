@@ -10,7 +10,7 @@
 #error "MAX_NODES (the template's node count) must be defined"
 #endif
 
-layout(local_size_x = 64) in;
+layout(local_size_x = POSE_GROUP) in;
 
 #include "generated/layout.glsl"
 #include "common/quat.glsl"

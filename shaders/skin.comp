@@ -9,7 +9,7 @@
 #error "SKIN_PEOPLE (people per invocation) must be defined"
 #endif
 
-layout(local_size_x = 64) in;
+layout(local_size_x = SKIN_GROUP) in;
 
 #include "generated/layout.glsl"
 

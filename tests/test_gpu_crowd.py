@@ -55,39 +55,48 @@ def compare(tpl, baked, crowd, time, gpu):
 
 
 def test_structs_match_std430_sizes():
+    assert layout.DRAW_COMMAND.dtype.itemsize == 20   # what glDrawElementsIndirect reads
     assert layout.VERTEX.dtype.itemsize == 64
     assert layout.INSTANCE.dtype.itemsize == 64
     assert layout.NODE_TRS.dtype.itemsize == 48
     assert layout.CLIP_INFO.dtype.itemsize == 64
     assert "struct Instance {" in layout.glsl_header()
+    # The draw reads an instance's colour past its placement and timing, skipping the rest.
+    assert layout.INSTANCE.attribute("color") == "32x 4f 16x/i"
 
 
 @pytest.mark.parametrize("struct", layout.STRUCTS, ids=lambda s: s.name)
 def test_probe_kernel_reads_every_field_where_numpy_put_it(struct):
     """A kernel reads records of the generated GLSL struct from a buffer packed by the numpy
-    dtype and writes every field back, in declaration order, as raw 16-byte words: the GLSL
-    offsets are numpy's."""
+    dtype and writes every field back, in declaration order, as raw 32-bit words: the GLSL
+    offsets and stride are numpy's."""
     from crowd.gpu import context
 
     n = 3
-    quads = struct.dtype.itemsize // 16
-    raw = np.random.default_rng(7).integers(1, 2**20, (n, 4 * quads)).astype(np.uint32)
+    words = struct.dtype.itemsize // 4
+    raw = np.random.default_rng(7).integers(1, 2**20, (n, words)).astype(np.uint32)
     writes = []
     for name, glsl, _ in struct.fields:
         base, _, count = glsl.partition("[")
         items = ([f"r.{name}[{i}]" for i in range(int(count.rstrip("]")))] if count
                  else [f"r.{name}"])
-        cols = [f"{item}[{c}]" for item in items for c in range(4)] if base == "mat4" else items
+        if base == "mat4":
+            cols = [f"{item}[{c}][{k}]" for item in items for c in range(4) for k in range(4)]
+        elif base.endswith("vec4"):
+            cols = [f"{item}[{k}]" for item in items for k in range(4)]
+        else:
+            cols = items
         for col in cols:
-            bits = {"uvec4": col, "ivec4": f"uvec4({col})"}.get(base, f"floatBitsToUint({col})")
-            writes.append(f"    quads_out[o + {len(writes)}u] = {bits};")
-    assert len(writes) == quads
+            bits = (col if base.startswith("u") else f"uint({col})" if base.startswith("i")
+                    else f"floatBitsToUint({col})")
+            writes.append(f"    words_out[o + {len(writes)}u] = {bits};")
+    assert len(writes) == words
     src = "\n".join([
         "#version 430", "layout(local_size_x = 1) in;", layout.glsl_header(),
         f"layout(std430, binding = 0) readonly buffer In {{ {struct.name} recs[]; }};",
-        "layout(std430, binding = 1) writeonly buffer Out { uvec4 quads_out[]; };",
+        "layout(std430, binding = 1) writeonly buffer Out { uint words_out[]; };",
         "void main() {", f"    {struct.name} r = recs[gl_GlobalInvocationID.x];",
-        f"    uint o = gl_GlobalInvocationID.x * {quads}u;", *writes, "}"])
+        f"    uint o = gl_GlobalInvocationID.x * {words}u;", *writes, "}"])
     ctx = context.headless()
     inp, out = ctx.buffer(raw.tobytes()), ctx.buffer(reserve=raw.nbytes)
     inp.bind_to_storage_buffer(0)

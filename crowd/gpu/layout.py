@@ -1,11 +1,14 @@
 """GPU data layouts, defined once: numpy structured dtypes that mirror std430 structs, the GLSL
-text of those structs, and the storage-buffer binding points.
+text of those structs, the storage-buffer binding points, the work-group sizes and the vertex
+attribute formats.
 
-Shaders never spell a struct or a binding number themselves: `#include "generated/layout.glsl"`
-gives them the structs generated from these dtypes, and the loader defines `BINDING_<NAME>`
-for every entry of BINDINGS. Fields are vec4/uvec4/mat4 only (std430 aligns them to 16 bytes
-and packs arrays of them without padding, unlike vec3), so the numpy itemsize is the std430
-size; each dtype's itemsize is asserted.
+Shaders never spell a struct, a binding number or a work-group size themselves: `#include
+"generated/layout.glsl"` gives them the structs generated from these dtypes, and the loader
+defines `BINDING_<NAME>` for every entry of BINDINGS and the group sizes (`POSE_GROUP`, ...)
+that Python dispatches with. Fields are vec4/uvec4/mat4 (std430 aligns them to 16 bytes and
+packs arrays of them without padding, unlike vec3), or, in a struct of nothing else, 32-bit
+scalars (aligned to 4: glDrawElementsIndirect's 20-byte command); so the numpy itemsize is the
+std430 size, and each dtype's itemsize is asserted.
 """
 
 from __future__ import annotations
@@ -18,7 +21,10 @@ _GLSL = {
     "uvec4": ("<u4", (4,)),
     "ivec4": ("<i4", (4,)),
     "mat4": ("<f4", (4, 4)),
+    "uint": ("<u4", ()),
+    "int": ("<i4", ()),
 }
+_SCALARS = ("uint", "int")
 
 
 def _field(glsl: str) -> tuple[str, tuple[int, ...], str, str]:
@@ -41,12 +47,25 @@ class Struct:
         parts = [(f, *_field(t)) for f, t, _ in fields]
         self.dtype = np.dtype([(f, b, shape) for f, b, shape, _, _ in parts])
         size = sum(np.dtype(b).itemsize * int(np.prod(shape)) for _, b, shape, _, _ in parts)
-        assert self.dtype.itemsize == size and size % 16 == 0, (name, self.dtype.itemsize)
+        scalars = [base in _SCALARS for _, _, _, base, _ in parts]
+        # std430: a struct of 16-byte members strides by 16; one of scalars alone by 4.
+        assert all(scalars) or not any(scalars), (name, "scalars mixed with vectors")
+        assert self.dtype.itemsize == size and size % (4 if all(scalars) else 16) == 0, \
+            (name, self.dtype.itemsize)
         self._glsl = [(f, base, arr, c) for (f, _, _, base, arr), (_, _, c) in
                       zip(parts, fields, strict=True)]
 
     def zeros(self, n: int) -> np.ndarray:
         return np.zeros(n, dtype=self.dtype)
+
+    def attribute(self, field: str, per_instance: bool = True) -> str:
+        """moderngl's buffer format that reads one float vec4 field of this struct as a vertex
+        attribute and skips the rest of each record ('32x 4f 16x/i')."""
+        offset = self.dtype.fields[field][1]
+        after = self.dtype.itemsize - offset - 16
+        assert self.dtype.fields[field][0] == np.dtype(("<f4", (4,))), (self.name, field)
+        parts = ([f"{offset}x"] if offset else []) + ["4f"] + ([f"{after}x"] if after else [])
+        return " ".join(parts) + ("/i" if per_instance else "")
 
     def glsl(self) -> str:
         body = "\n".join(f"    {t} {f}{a};  // {c}" for f, t, a, c in self._glsl)
@@ -138,12 +157,25 @@ BASIS_TERM = Struct("BasisTerm", [
     ("jb", "vec4", "xyz: (J - I) t_b per unit of the coefficient, w: 0"),
 ])
 
+# glDrawElementsIndirect's command, one per person, written by the cull pass.
+DRAW_COMMAND = Struct("DrawCommand", [
+    ("count", "uint", "indices of the person's level of detail"),
+    ("instance_count", "uint", "1 when visible, else 0"),
+    ("first_index", "uint", "the level's first index"),
+    ("base_vertex", "int", "the person's first vertex in the skin pass's output"),
+    ("base_instance", "uint", "the person (its Instance record)"),
+])
+
+# Work-group sizes (local_size_x) of the compute passes, which the dispatches divide by.
+POSE_GROUP = 64   # pose.comp and cull.comp: one invocation per person
+SKIN_GROUP = 64   # skin.comp and deform_basis.comp: one invocation per template vertex
+
 # Skinning palettes hold the top three rows of each joint's affine matrix (placement * world *
 # inverse bind): 48 bytes, not a mat4's 64; the bottom row is always (0, 0, 0, 1).
 PALETTE_ROWS = 3
 
 STRUCTS = (VERTEX, INSTANCE, NODE_TRS, CLIP_INFO, DEFORM_VERTEX, DEFORM_BONE, BASIS_VERTEX,
-           BASIS_TERM)
+           BASIS_TERM, DRAW_COMMAND)
 
 BINDINGS = {
     "VERTICES": 0,
@@ -175,5 +207,6 @@ def glsl_header() -> str:
 
 
 def defines() -> dict[str, int]:
-    """BINDING_<NAME> defines for every storage block, and PALETTE_ROWS."""
-    return {**{f"BINDING_{k}": v for k, v in BINDINGS.items()}, "PALETTE_ROWS": PALETTE_ROWS}
+    """BINDING_<NAME> defines for every storage block, PALETTE_ROWS and the work-group sizes."""
+    return {**{f"BINDING_{k}": v for k, v in BINDINGS.items()}, "PALETTE_ROWS": PALETTE_ROWS,
+            "POSE_GROUP": POSE_GROUP, "SKIN_GROUP": SKIN_GROUP}

@@ -26,8 +26,6 @@ from ..view.camera import Camera
 from . import context, layout, shaders
 from .offscreen import BACKGROUND, SAMPLES
 
-POSE_GROUP = 64   # local_size_x of pose.comp and cull.comp
-SKIN_GROUP = 64   # local_size_x of skin.comp (and deform_basis.comp)
 SKIN_PEOPLE = 8   # people per skin.comp invocation: its vertex's data is read once for them
 MAX_GROUPS = 65535  # GL's guaranteed minimum of GL_MAX_COMPUTE_WORK_GROUP_COUNT per axis
 # GL_SHADER_STORAGE_BUFFER_OFFSET_ALIGNMENT is at most 256 bytes by the GL 4.3 spec (moderngl
@@ -35,10 +33,6 @@ MAX_GROUPS = 65535  # GL's guaranteed minimum of GL_MAX_COMPUTE_WORK_GROUP_COUNT
 SSBO_OFFSET_ALIGN = 256
 LOD_MAX = 4  # levels of detail the cull pass can choose from
 
-
-# glDrawElementsIndirect's command: count, instanceCount, firstIndex, baseVertex, baseInstance.
-DRAW_COMMAND = np.dtype([("count", "<u4"), ("instance_count", "<u4"), ("first_index", "<u4"),
-                         ("base_vertex", "<i4"), ("base_instance", "<u4")])
 
 
 @dataclass
@@ -141,7 +135,7 @@ class CrowdGPU:
                 "PALETTE": 16 * layout.PALETTE_ROWS * self.num_joints,
                 "OUT_POSITIONS": 16 * self.stride,
                 "OUT_NORMALS": 16 * self.stride,
-                "COMMANDS": DRAW_COMMAND.itemsize,
+                "COMMANDS": layout.DRAW_COMMAND.dtype.itemsize,
                 **({"COEFFICIENTS": 4 * self.coef_stride, "BODY_NODES": 16 * self.num_nodes,
                     "BODY_INVERSE_BIND": 64 * self.num_joints} if self.model is not None
                    else {})}
@@ -207,7 +201,7 @@ class CrowdGPU:
                             "BODY_NODES": self.ctx.buffer(delta.tobytes()),
                             "BODY_INVERSE_BIND": self.ctx.buffer(ibm.tobytes())}
             self._people += list(self._bodies.values())
-        color = (self.instances, "32x 4f 16x/i", "a_color")
+        color = (self.instances, layout.INSTANCE.attribute("color"), "a_color")
         self.vao = self.ctx.vertex_array(
             self.draw_prog, [(self.out_positions, "4f", "a_position"),
                              (self.out_normals, "4f", "a_normal"), color],
@@ -239,7 +233,7 @@ class CrowdGPU:
         for chunk in self.chunks():
             self._bind_chunk(chunk, "INSTANCES", "PALETTE", *bodies)
             prog["u_count"].value = chunk.count
-            prog.run(group_x=-(-chunk.count // POSE_GROUP))
+            prog.run(group_x=-(-chunk.count // layout.POSE_GROUP))
         self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT)
 
     def skin(self) -> None:
@@ -253,7 +247,7 @@ class CrowdGPU:
         prog["u_vertices"].value = self.num_vertices
         prog["u_stride"].value = self.stride
         prog["u_joints"].value = self.num_joints
-        groups_x = -(-self.num_vertices // SKIN_GROUP)
+        groups_x = -(-self.num_vertices // layout.SKIN_GROUP)
         for chunk in self.chunks():
             self._bind_chunk(chunk, "PALETTE", "OUT_POSITIONS", "OUT_NORMALS", *deform)
             prog["u_count"].value = chunk.count
@@ -285,7 +279,7 @@ class CrowdGPU:
             self._bind_chunk(chunk, "PALETTE", "COMMANDS")
             prog["u_count"].value = chunk.count
             prog["u_first"].value = chunk.start
-            prog.run(group_x=-(-chunk.count // POSE_GROUP))
+            prog.run(group_x=-(-chunk.count // layout.POSE_GROUP))
         self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT
                                 | moderngl.COMMAND_BARRIER_BIT)
 
@@ -310,8 +304,8 @@ class CrowdGPU:
         self.vao.render_indirect(self.commands, moderngl.TRIANGLES, count=self.count)
 
     def commands_array(self) -> np.ndarray:
-        """(N,) DRAW_COMMAND records the last cull pass wrote."""
-        return np.frombuffer(self.commands.read(), DRAW_COMMAND)[:self.count].copy()
+        """(N,) layout.DRAW_COMMAND records the last cull pass wrote."""
+        return np.frombuffer(self.commands.read(), layout.DRAW_COMMAND.dtype)[:self.count].copy()
 
     def visible(self) -> np.ndarray:
         """(N,) bool: which people the last cull pass kept."""
@@ -461,7 +455,7 @@ def template_basis(ctx: moderngl.Context, model, max_block: int
             coef.bind_to_storage_buffer(layout.BINDINGS["COEFFICIENTS"])
             out.bind_to_storage_buffer(layout.BINDINGS["BASIS_OUT"])
             prog["u_rows"].value = n
-            prog.run(group_x=-(-v // SKIN_GROUP), group_y=n)
+            prog.run(group_x=-(-v // layout.SKIN_GROUP), group_y=n)
             a = np.frombuffer(out.read(), np.float32).reshape(n, v, 4, 4)[..., :3]
             jac = np.swapaxes(a[:, :, 1:], -1, -2).astype(np.float64)   # (n, V, 3, 3) rows
             disp = a[:, :, 0]
