@@ -24,7 +24,7 @@ layout(std430, binding = BINDING_INVERSE_BIND) readonly buffer InverseBind { mat
 layout(std430, binding = BINDING_PALETTE) writeonly buffer Palette { vec4 palette[]; };
 #ifdef USE_BODIES
 // Each person's adapted skeleton: node rest translations minus the template's (xyz), and
-// inverse bind matrices; placement.w of the instance's extra: root-motion scale.
+// inverse bind matrices; the root-motion scale (the leg ratio) is the instance's extra.y.
 layout(std430, binding = BINDING_BODY_NODES) readonly buffer BodyNodes { vec4 body_nodes[]; };
 layout(std430, binding = BINDING_BODY_INVERSE_BIND) readonly buffer BodyInverseBind {
     mat4 body_inverse_bind[];
