@@ -105,11 +105,9 @@ def run_bench(template: Template, sizes: list[int], size: tuple[int, int] = (640
     """Benchmark every crowd size; returns the JSON-able report. With `bodies`, every person
     has a body of its own and the skin pass deforms it (the product's path); without, the
     skin pass only skins the template."""
-    import moderngl
 
     from ..gpu import context
-    from ..gpu.offscreen import BACKGROUND
-    from ..gpu.passes import CrowdGPU, _frame_targets, draw_floor
+    from ..gpu.passes import CrowdGPU, draw_people, frame_targets
     from ..sizing.body import build_model, deform
     from ..view.camera import Camera, look_at, perspective
 
@@ -130,17 +128,11 @@ def run_bench(template: Template, sizes: list[int], size: tuple[int, int] = (640
         cam = Camera(look_at(np.array([0.0, half, 2.2 * half + 5]), np.zeros(3)),
                      perspective(np.radians(45), size[0] / size[1], 0.5, 10 * half + 50),
                      *size)
-        fbo, _ = _frame_targets(ctx, *size)
-        def draw(fbo=fbo, cam=cam, gpu=gpu):
-            fbo.use()
-            ctx.enable(moderngl.DEPTH_TEST)
-            fbo.clear(*BACKGROUND, 1.0, depth=1.0)
-            draw_floor(ctx, cam, np.zeros(3), 150.0)
-            gpu.draw(cam)
+        fbo, _ = frame_targets(ctx, *size)
 
         passes = {"pose": gpu.pose, "skin": lambda t, gpu=gpu: gpu.skin(),
                   "cull": lambda t, gpu=gpu, cam=cam: gpu.cull(cam),
-                  "draw": lambda t, draw=draw: draw()}
+                  "draw": lambda t, gpu=gpu, cam=cam, fbo=fbo: draw_people([gpu], cam, fbo)}
         totals = {k: 0.0 for k in passes}
         queries = {k: ctx.query(time=True) for k in passes}
         frame_total = 0.0

@@ -143,18 +143,14 @@ class CrowdView:
 
     def populate(self) -> None:
         """(Re)build every person from the current seed."""
-        from ..gpu.passes import CrowdGPU
+        from ..gpu.passes import pipelines_for
         from ..scene.people import build_groups
 
         for p in self.pipelines:
             p.release()
         self.scene.seed = self.state.seed
         self.groups = build_groups(self.scene, self.templates, self.count, log=self.log)
-        self.pipelines = []
-        for g in self.groups:
-            gpu = CrowdGPU(g.template, g.baked, ctx=self.ctx, model=g.model)
-            gpu.set_crowd(g.crowd, g.colors, g.coefficients)
-            self.pipelines.append(gpu)
+        self.pipelines = pipelines_for(self.groups, ctx=self.ctx)
 
     def camera(self) -> Camera:
         return self.orbit.camera(*self.size)

@@ -72,18 +72,13 @@ def render_scene(scene: str | Path, instances: int | None = None, time: float = 
     """Render a scene's crowd at `time` on the GPU passes; returns (PNG path, people drawn)."""
     from ..exchange import gltf_io
     from ..exchange.png import write_png
-    from ..gpu.passes import CrowdGPU, render_frame
+    from ..gpu.passes import pipelines_for, render_frame
     from ..scene.files import load_scene
     from ..scene.people import build_groups, scene_camera
 
     sc = load_scene(scene)
     templates = {sex: gltf_io.load(path) for sex, path in sc.templates.items()}
-    groups = build_groups(sc, templates, instances)
-    pipelines = []
-    for g in groups:
-        gpu = CrowdGPU(g.template, g.baked, model=g.model)
-        gpu.set_crowd(g.crowd, g.colors, g.coefficients)
-        pipelines.append(gpu)
+    pipelines = pipelines_for(build_groups(sc, templates, instances))
     cam = scene_camera(sc, *size)
     rgb = render_frame(pipelines, time, cam)
     drawn = int(sum(p.visible().sum() for p in pipelines))

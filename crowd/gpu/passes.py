@@ -514,17 +514,35 @@ def _floor_vao(ctx: moderngl.Context, prog: moderngl.Program) -> moderngl.Vertex
     return ctx.vertex_array(prog, [])
 
 
+def pipelines_for(groups, ctx: moderngl.Context | None = None) -> list[CrowdGPU]:
+    """One pipeline per group of people on one template (`crowd.scene.people.build_groups`),
+    its crowd, colours and bodies uploaded."""
+    out = []
+    for g in groups:
+        gpu = CrowdGPU(g.template, g.baked, ctx=ctx, model=g.model)
+        gpu.set_crowd(g.crowd, g.colors, g.coefficients)
+        out.append(gpu)
+    return out
+
+
 def draw_frame(pipelines: list[CrowdGPU], time: float, camera: Camera,
                fbo: moderngl.Framebuffer, floor: bool = True) -> None:
     """Pose, skin and cull every pipeline, then draw the floor and them all into `fbo` (an
     offscreen target or a window's screen)."""
     if not pipelines:
         raise ValueError("draw_frame needs at least one pipeline")
-    ctx = pipelines[0].ctx
     for p in pipelines:
         p.pose(time)
         p.skin()
         p.cull(camera)
+    draw_people(pipelines, camera, fbo, floor)
+
+
+def draw_people(pipelines: list[CrowdGPU], camera: Camera, fbo: moderngl.Framebuffer,
+                floor: bool = True) -> None:
+    """The draw pass alone: the floor and every pipeline's people, as their last pose, skin
+    and cull passes left them, into `fbo`."""
+    ctx = pipelines[0].ctx
     fbo.use()
     ctx.enable(moderngl.DEPTH_TEST)
     ctx.disable(moderngl.CULL_FACE)
@@ -542,7 +560,7 @@ def render_frame(pipelines: list[CrowdGPU], time: float, camera: Camera,
     ctx = pipelines[0].ctx if pipelines else None
     if ctx is None:
         raise ValueError("render_frame needs at least one pipeline")
-    fbo, resolve = _frame_targets(ctx, camera.width, camera.height)
+    fbo, resolve = frame_targets(ctx, camera.width, camera.height)
     draw_frame(pipelines, time, camera, fbo, floor)
     ctx.copy_framebuffer(resolve, fbo)
     h, w = camera.height, camera.width
@@ -552,7 +570,10 @@ def render_frame(pipelines: list[CrowdGPU], time: float, camera: Camera,
 
 
 @functools.lru_cache(maxsize=4)
-def _frame_targets(ctx: moderngl.Context, w: int, h: int):
+def frame_targets(ctx: moderngl.Context, w: int, h: int
+                  ) -> tuple[moderngl.Framebuffer, moderngl.Framebuffer]:
+    """The multisampled frame a crowd is drawn into and the plain one it resolves to, w x h,
+    cached per size."""
     # Kept alive, as in offscreen.py: releasing a bound framebuffer trips the next one.
     ms = ctx.framebuffer([ctx.renderbuffer((w, h), 4, samples=SAMPLES)],
                          ctx.depth_renderbuffer((w, h), samples=SAMPLES))
