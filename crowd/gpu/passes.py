@@ -19,6 +19,7 @@ import moderngl
 import numpy as np
 
 from ..motion.pose import BakedClips, Crowd
+from ..sizing.body import LENGTH_CHAINS, vertex_terms
 from ..template import Template
 from ..transforms import to_gl
 from ..view import culling, lod
@@ -360,8 +361,6 @@ def deform_defines(model) -> dict[str, int]:
 def pack_deform_vertices(model) -> tuple[np.ndarray, np.ndarray]:
     """The body-independent deformation terms of every template vertex (crowd.sizing.body's
     vertex_terms) as DeformVertex records, and the DeformBone table."""
-    from ..sizing.body import LENGTH_CHAINS, vertex_terms
-
     b = model.bone_joint.shape[0]
     if b > layout.MAX_DEFORM_BONES or len(LENGTH_CHAINS) != layout.LENGTH_CHAIN_COUNT:
         raise ValueError(f"{model.name}: {b} deformation bones and {len(LENGTH_CHAINS)} length "
@@ -483,7 +482,6 @@ def template_basis(ctx: moderngl.Context, model, max_block: int
 def chain_ranges(model) -> dict[str, object]:
     """Uniforms of common/deform.glsl: each length chain's range in the sorted bone table,
     and the girdle copies' range (see pack_deform_vertices)."""
-    from ..sizing.body import LENGTH_CHAINS
 
     count = [int((model.bone_chain == c).sum()) for c in range(len(LENGTH_CHAINS))]
     first = list(np.concatenate([[0], np.cumsum(count)[:-1]]).astype(int))

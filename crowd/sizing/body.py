@@ -1077,8 +1077,10 @@ def joint_basis(model: BodyModel) -> np.ndarray:
 # --- the per-vertex formula -----------------------------------------------------------------
 
 @dataclass
-class _Terms:
-    """Body-independent per-vertex quantities of n vertices (float64 unless noted)."""
+class VertexTerms:
+    """Body-independent per-vertex quantities of n vertices (float64 unless noted): what
+    `_evaluate` combines with a body's coefficient row, and what the GPU's deform-and-skin
+    pass gets as DeformVertex records (`crowd.gpu.passes.pack_deform_vertices`)."""
 
     weight: np.ndarray   # (n, 4) w_i
     grad: np.ndarray     # (n, 4, 3) g_i
@@ -1137,7 +1139,7 @@ def _spline3(x: np.ndarray, knots: np.ndarray, values: np.ndarray
             (values[lo + 1] - values[lo]) * ds)
 
 
-def vertex_terms(model: BodyModel, vertices: np.ndarray) -> _Terms:
+def vertex_terms(model: BodyModel, vertices: np.ndarray) -> VertexTerms:
     """The body-independent part of the formula for `vertices` (n,) int64."""
     p = model.template.positions.astype(np.float64)[vertices]
     bone = model.vertex_bone[vertices]
@@ -1219,7 +1221,7 @@ def vertex_terms(model: BodyModel, vertices: np.ndarray) -> _Terms:
     e_b = tr.extent[1]
     sz, dsz = _smooth(-tz / e_b)
     pz, dpz = -sz, dsz / e_b
-    return _Terms(weight=w, grad=g, d=d, axis=e, rho=rho, limb=limb, lo=lo, sb=sb, dsb=dsb,
+    return VertexTerms(weight=w, grad=g, d=d, axis=e, rho=rho, limb=limb, lo=lo, sb=sb, dsb=dsb,
                   head=model.bone_head[bone], s=s, ds=ds, wc=wc, beta=beta, dbeta=dbeta,
                   gam=gam, dgam=dgam,
                   gc=gc, wt=wt, gt=gt, h=h,
@@ -1232,7 +1234,7 @@ def _outer(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., :, None] * b[..., None, :]
 
 
-def _evaluate(model: BodyModel, c: _Coef, tm: _Terms, jacobian: bool
+def _evaluate(model: BodyModel, c: _Coef, tm: VertexTerms, jacobian: bool
               ) -> tuple[np.ndarray, np.ndarray | None]:
     """Displacements (N, n, 3) and, with jacobian, J - I (N, n, 3, 3) of the module
     docstring's formula, for coefficient blocks c (N bodies) and terms tm (n vertices)."""
