@@ -1,79 +1,17 @@
 """The 21 body measurements of the paper's Table 1, found on a template once (§3.5.1).
 
 `analyse(template)` slices the mesh, re-posed from its bind pose into the canonical posture
-(`crowd.analysis.posture`: upper arms 50 degrees under the horizontal, whatever posture it is bound
-in), with planes placed from the rig (`crowd.analysis.rig`) and restricted to the body regions of
-the segmentation (`crowd.analysis.segmentation`), and returns a
-`crowd.analysis.measure.Measurer`: the rules that placed each slice, and the template's slices round
-each place a rule can move to on another body (a band), as edge proxies (v_i, v_j, r). It
+(`crowd.analysis.posture`: upper arms 50 degrees under the horizontal, whatever posture it is
+bound in), with planes placed from the rig (`crowd.analysis.rig`) and restricted to the body
+regions of the segmentation (`crowd.analysis.segmentation`), and returns a
+`crowd.analysis.measure.Measurer`: the rules that placed each slice, and the template's slices
+round each place a rule can move to on another body (a band), as edge proxies (v_i, v_j, r). It
 measures any deformed copy of the template, vectorised over thousands of bodies, by
 evaluating the rules on that body's own joints and surface: what a fresh analysis of the
 copy's own mesh finds, as `crowd measure` of a fitted avatar does.
 
-Slices: a plane's intersection with the mesh is walked into ordered chains of cut edges
-(`section`). Only triangles whose three vertices lie in the landmark's regions take part (the
-right leg for the calf, the torso and legs for the hip, never an arm), and of what is left only
-the closed loop around the bone is kept: the one whose polygon, in the plane, encloses the point
-where the bone (or, for the torso, the pelvis-to-neck axis) meets the plane. Vertices at one
-position (UV or normal seams) are welded first, so seams never break a loop.
-
-Where the planes go. Table 1 places slices at joints and at fractions of bones, and its lengths
-are differences of joint coordinates that assume a vertical limb. Where ANSUR II (Gordon et al.
-2014, whose variables each landmark is tied to) or ISO 7250 defines a measurement differently,
-that definition is used, and `LANDMARKS` says so per landmark:
-
-- limb girths are perpendicular to the bone; the calf is the maximum and the ankle the minimum
-  over a range of the lower leg (ANSUR; each body's extremum is found exactly, not on a grid),
-  the thigh is at the gluteal furrow, just below the crotch (ANSUR), the wrist at the wrist
-  joint and the knee at the knee joint (Table 1), the upper arm at mid-length (ANSUR's biceps
-  level; ANSUR tapes it flexed, a mannequin's is not);
-- torso girths are horizontal (perpendicular to the body's up), at levels set from the
-  skeleton and the crotch, as ANSUR II's means place its landmarks: the waist at the
-  omphalion, which a mesh does not show (`WAIST_FRACTION` of the way from the hip joints to
-  the neck joint), the hip at the buttock point (`HIP_FRACTION` of the way from the crotch up
-  to the waist) and the chest at the bust point (`CHEST_FRACTION` of the way from the waist to
-  the neck joint). A greatest protrusion is where a tape goes, but on a flat seat or chest it
-  is no single level, and the level a search finds jumps with small changes of shape (on a
-  fitted male mannequin the hip's fell 85 mm);
-- heights (stature, crotch, waist) are vertical in the bind pose, from the soles; the arm
-  lengths are Table 1's joints without its vertical arm: the forearm from elbow joint to wrist
-  joint along the bone, the upper arm from the acromion, as ANSUR tapes it with the arm
-  hanging: the acromion's height above the shoulder joint plus the joint-to-joint length;
-- the acromion is a bony point that a mesh does not show, so it is placed from the shoulder
-  joint, over the humeral head (`ACROMION_ABOVE_SHOULDER`, `ACROMION_OUTSIDE_SHOULDER`), the
-  same on every body and in every posture. The back width is the biacromial breadth Table 2
-  ties it to. (Table 1's back width, the torso's back half at mid-scye, read 2.3 SD short of
-  the survey means on the mannequins built from them, and the top of the segmentation's
-  shoulder seam, tried as the acromion, sits 52-59 mm over the mannequins' shoulder joints,
-  1.0-1.4 SD long on the upper arm, and inside the joints on the MakeHuman rigs: fitted to
-  typical people, both made every body's shoulders broader and its upper arms shorter);
-- the crotch and back curves lie in the mid-sagittal plane (through the mid-hips, normal to
-  the body's left) and end where the waist (and, for the back, the neck joint's) level cuts
-  them. They follow the midline's skin: where a tape
-  would bridge the gluteal cleft (2-3 cm deep on the bodies here) the curve dips into it, and
-  the curve is split at its lowest point, where ANSUR's crotch point need not lie.
-
-Four landmarks measure what ANSUR measured, but not as ANSUR did, by an amount a mesh cannot
-tell (`Landmark.relative`). The chest girth: it is taken at the women's bust point (45% of the
-way from the waist to the neck joint, a little under ANSUR II women's 48%), below the men's
-(53%), where a man's chest is narrower (on the male mannequin 5% less girth), so that a
-typical man's targets there would give him a ridge of a chest. The crotch curves: the cleft,
-and the split (the mannequins, built to the survey's means, read the posterior length 2.6-3.6
-SD short, and the templates here split the curve 44-56% of the way back where ANSUR's means
-split it 55-57%). The chest width:
-the full breadth of the chest's section, where ANSUR's caliper, with the arms hanging, stops
-short of it (the survey's mean breadth, depth and girth fit no convex section: the girth is
-92-98% of the perimeter of their rectangle; the mannequins read 2.9-4.6 SD wide). Survey
-values become a template's targets there as ratios to the survey's mean (for the crotch
-curves, of what they add to the crotch-to-waist rise; `crowd.sizing.anthropometry.to_template`), so
-that fitting a typical person keeps the template's seat and chest, instead of doubling the
-one and making the other narrow and deep.
-
-Levels and offsets scale with the body (fractions of stature or of bones), so a template
-scaled by k is sliced at the scaled places and measures exactly k times as much.
-
-Table 1 measures the right side; so does this. Units: the template's metres in, millimetres
-out, as ANSUR reports them.
+How slices are cut and where each plane goes, and why (ANSUR II's definitions, the four
+relative landmarks), is in `docs/analysis.md`.
 """
 
 from __future__ import annotations

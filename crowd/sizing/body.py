@@ -15,110 +15,8 @@ at a vertex's neighbours, solves anything per vertex, or processes a body's mesh
 compute shader can replicate it line by line; `displacement` is the reference it is tested
 against.
 
-The math, for vertex v at bind position p with deformation bones b_i, weights w_i and weight
-gradients g_i (i < 4: the skin weights gathered on the deformation bones, skinning defects
-dropped, smoothed over the mesh over SMOOTH_WIDTH; `BodyModel`), for one body (vectors in the
-skin's bind space, metres):
-
-Length (§3.4: scale along the bone in its LCS, shift the children by the same amount). Bone j
-has joint q_j, unit axis e_j (its LCS +X, `crowd.analysis.rig`), length l_j to its chain child (0
-for leaves) and ramp h_j = min(RAMP_MAX, RAMP_FRACTION l_j). With x_j = (p - q_j) . e_j,
-
-    s_j(x) = 0 (x <= 0) | x^2/(4h) (x < 2h) | x - h (x < l - 2h) | l - 2h - (l - x)^2/(4h)
-             (x < l) | l - 2h (x >= l)                        a C1 clamp of x to [0, l]
-    k_j = (F_j - 1) l_j / (l_j - 2 h_j)                        F_j: its length multiplier
-
-so k_j s_j(l_j) = (F_j - 1) l_j: the child joint moves by exactly the stretch, everything past
-it shifts rigidly, nothing behind the joint moves, and the ramps keep the surface free of
-creases at the joint planes. A length chain c (LENGTH_CHAINS: the torso pelvis..head, each arm
-clavicle..hand, each leg thigh..foot) has one continuous field, the sum over its bones,
-
-    L_c(p) = r_c + sum_{j in c} k_j s_j(x_j) e_j,   r_c: the chain root joint's displacement,
-
-and the vertex takes sum_c W_c L_c(p), W_c = sum of its weights w_i on chain c's bones (so a
-vertex weighted to the pelvis but lying above spine_1 still gets spine_1's stretch). A limb
-hangs from the torso: near its root it follows the torso's own field, further out its root
-joint's displacement r_c = L_torso(q_root), so skin weighted to both (a hip above the hip
-joint, the side of the chest that follows a clavicle) moves with the torso. With
-beta_c = S(x_root / (ROOT_BLEND l_root)) W'_c / W_c, W'_c the weight on the limb's bones past
-its girdle (the clavicle; all of a leg's),
-
-    L_c(p) = (1 - beta_c) L_torso(p) + beta_c r_c + sum_{j in c} k_j s_j(x_j) e_j   (limbs)
-
-The legs' roots also climb the trunk: r_c of each leg moves up by (D - 1) CROTCH_CLIMB d0, D
-the crotch depth and d0 the template's hip joints' height above the crotch
-(`BodyModel.crotch_depth`), so the skeleton's legs, and their skin away from the root, rise
-against the trunk, and the floor shift then lowers the trunk onto them: the hip joints end
-higher above the crotch, which with the skeleton's waist sets the crotch-to-waist rise.
-
-The trunk's weight W_T (below) also takes an arm's skin round the armpit: its weight on the
-arm's bones past the girdle times 1 - S(x_u / (ARMPIT_BLEND l_u)), x_u and l_u along and the
-length of the upper arm, so that a chest that widens or flattens carries that skin with it
-instead of pushing its side into it (the faces between turned over).
-
-The torso's own skin also widens with the clavicles, whatever its skin weights say:
-W_torso takes L_torso(p) + gamma(h) sum_{clavicles j} k_j s_j(x_j) e_j, with gamma a C1 ramp
-from 0 at the chest girth's level to 1 at mid-scye, halfway from the top spine joint to the
-neck joint (h as in the trunk field below), so the shoulders' breadth follows the arms out and
-the bust does not.
-
-Limb girth (SCODEF, §3.3.1): a bone of a limb (thigh, calf / upper arm, forearm, hand) has
-chain coordinate t = t0_j + x_j / tl_j (thigh 0..1, calf 1..2; the hand continues the
-forearm). The limb's profile r(t) is a C1 spline through knots t_k on the landmark slices
-(`LEG_KNOTS`, `ARM_KNOTS`) whose values are the girth multipliers, 1 at the hip, the shoulder
-and the ankle joints: between knots r = r_k + (r_k+1 - r_k) S((t - t_k)/(t_k+1 - t_k)),
-S(u) = 3u^2 - 2u^3, zero slope at every knot (so a multiplier holds exactly on its slice) and
-constant past the ends. Influence i adds w_i (r(t) - 1) rho, rho = d - x e the radial offset
-from the bone's axis (d = p - q_bi). A foot influence takes the calf's frame and coordinate
-(the profile is 1 from the ankle joint on, so only the skin above it changes).
-
-Head: influence i on the head bone adds w_i (eta - 1) d, the head scaled about its joint,
-eta = 1 + HEAD_SHARE (neck_length - 1).
-
-Trunk field T(p) (hip, waist, chest, belly, buttocks), taken with the summed weight W_T of the
-vertex's trunk bones (pelvis, spine, neck, clavicles, thighs; and the armpit's share, above):
-body axes up U, left X, front Z from the rig, origin o the pelvis joint, h = (p - o).U,
-u = (p - o).X - a_u h,
-z = (p - o).Z - a_z h (offsets from the pelvis-to-neck axis). Lateral and depth profiles
-alpha(h), beta(h) are C1 splines like r(t) through `TRUNK_KNOTS` (1 at the thigh-girth level,
-hip, waist, chest, 1 at the shoulders). The lower torso (the belly region of §3.3.1's Fig. 8,
-and the buttocks) scales depth about the crotch point's depth z_c, by Fb in front and Bk
-behind, with the profile pi = pi_h + (1 - pi_h) q(h) psi_u(|u|): pi_h(h) is 0 at h_low below
-the crotch, 1 from the hip level to the waist, 0 at the chest; the seat term brings it to 1
-between the legs (q: 0 at h_low, 1 from the crotch to the hip level, 0 by the waist; psi_u
-below), so that the seat, which the front curve crosses from the crotch point forward, scales
-with the belly: without it (pi = 1/2 at the crotch) the front curve could not come within
-~35 mm of the crotch-to-waist rise, which 15% of ANSUR II men's are. So that the map can
-never fold it integrates the blended local scale: with t = z - z_c, sigma(t) =
-S((t + W)/(2W)) and Sigma(t) its integral from 0 (`_blend`),
-
-    z1 - z_c = t + pi [(Bk - 1)(t - Sigma(t)) + (Fb - 1) Sigma(t)]
-
-whose slope in z is 1 + pi ((Bk - 1)(1 - sigma) + (Fb - 1) sigma) > 0. The underside of the
-buttocks then reaches back by c = `crotch_shift`(Fb, Bk) with psi = psi_h(h) psi_u(|u|)
-psi_z(t) (psi_h: 1 at the crotch point's level, 0 at h_low and the hip level; psi_u: 1 within
-CROTCH_CORE of the hip joints' half-spacing, 0 at it; psi_z: 0 from the crotch point forward,
--1 at the back end of the crotch curve), which lengthens the back curve at the seat, where
-neither the hip girth nor the front curve is taken:
-
-    u' = alpha u,   z' = beta (z1 + c psi),   T = (u' - u) X + (z' - z) Z
-
-Displacement and Jacobian (G_c, G_T: the summed weight gradients of chain c's and of the trunk
-bones; sigma_n: the floor shift):
-
-    D = sum_c W_c L_c + sum_i w_i R_i + W_T T + sigma_n U,   R_i = radial_i + head_i
-    J = I + sum_c (W_c dL_c/dp + L_c G_c^T) + sum_i (w_i dR_i/dp + R_i g_i^T)
-          + W_T dT/dp + T G_T^T
-    p' = p + D,   n' = normalise(cof(J) n)     (cofactor: det(J) J^-T, exact for any J)
-
-The gradient terms make J the differential of the blended field along the surface (the g are
-tangent), so n' follows the deformed triangles. Every term is linear in the coefficient row
-(products of shape factors are coefficients of their own), so a set of vertices also deforms
-as `coefficients @ basis` (`BodyModel.basis`): the fit deforms its proxy vertices that way,
-and `deform` whole bodies.
-
-Vertices that share a position (UV seams) carry the data of their group's first vertex
-(`crowd.mesh.weld_map`), so they move by one displacement and seams never open.
+The math (length fields, limb girth profiles, the trunk field, the Jacobian and normals) is
+written out in `docs/sizing.md`; the GLSL twin is `shaders/common/deform.glsl`.
 """
 
 from __future__ import annotations
@@ -258,7 +156,7 @@ def profile_basis(x: np.ndarray, knots: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 def length_clamp(x: np.ndarray, length: np.ndarray, ramp: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
-    """The C1 clamp s(x) of the module docstring and s'(x); length, ramp broadcast with x.
+    """The C1 clamp s(x) of `docs/sizing.md` and s'(x); length, ramp broadcast with x.
     Zero (and zero slope) where length is 0 (leaf bones)."""
     h = np.maximum(ramp, 1e-12)
     a, b = 2.0 * h, length - 2.0 * h
@@ -1184,7 +1082,7 @@ def vertex_terms(model: BodyModel, vertices: np.ndarray) -> VertexTerms:
     wt = np.where(trunk, w, 0.0).sum(axis=1)
     gt = np.where(trunk[..., None], g, 0.0).sum(axis=1)
     # An arm's skin round the armpit takes the trunk field too, fading out down the upper arm
-    # (the module docstring).
+    # (`docs/sizing.md`).
     for ci, chain in enumerate(LENGTH_CHAINS):
         if chain.startswith("arm_"):
             b = model.bone_role.index("upper_arm" + chain[3:])

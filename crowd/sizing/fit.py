@@ -1,57 +1,16 @@
 """Body parameters from target measurements (paper §3.5.2), vectorised over N bodies.
 
 `fit(template, targets)` finds, for each of N bodies, the 21 multipliers of
-`crowd.sizing.body.PARAMS` whose deformed body measures the targets. Like the paper it works on the
-proxies only: it
-deforms just the template vertices the measurer reads (`Measurer.vertices`) and the joints of
-the adapted skeleton, in closed form (`crowd.sizing.body.joint_basis`), never a whole mesh; but it
-measures them with the measurer's rules evaluated on each body (`crowd.analysis.measure`), so what
-it reaches is what a fresh analysis of the written avatar finds. Keys left out of the targets
+`crowd.sizing.body.PARAMS` whose deformed body measures the targets. Like the paper it works
+on the proxies only: it deforms just the template vertices the measurer reads
+(`Measurer.vertices`) and the joints of the adapted skeleton, in closed form
+(`crowd.sizing.body.joint_basis`), never a whole mesh; but it measures them with the
+measurer's rules evaluated on each body (`crowd.analysis.measure`), so what it reaches is what
+a fresh analysis of the written avatar finds. Keys left out of the targets
 are aimed at `predicted` (the survey's prediction given the targets, softly: they give way to
 the requested keys) or, without one, held at the template's own values.
 
-The solver replaces the paper's one-multiplier-at-a-time binary search (which cannot account
-for landmarks that move one another: a longer thigh moves the hip and thigh slices, a deeper
-belly lengthens the crotch curve) by a joint, equally robust and much faster one, on log
-multipliers against log measurements (girths are exactly linear there, lengths nearly):
-
-1. Several bodies start from the solution for the targets' geometric mean (Newton with
-   exact Jacobians by central differences, one body), each moved by the linear model there
-   towards its own targets, and (from CURVATURE_BODIES bodies on) by a quadratic model there
-   where that moves it little (`_Curvature`); one body starts from the template.
-2. Per body, Levenberg-Marquardt steps on a Jacobian started at the mean body's, moved by
-   its curvature, and improved by Broyden's rank-one update after every step
-   (`_levenberg_broyden`). Each multiplier stays within its bounds (the paper's [0.1, 10];
-   bones within [0.5, 2], the crotch depth within CROTCH_DEPTH_RANGE); one at its bound that
-   a step would push out is held there.
-3. Bodies leave the iteration once every key is within TOL_MM, or when they stop improving;
-   each iteration costs one deformation of the active bodies' proxies (a matrix product with
-   the proxies' basis) and one measurement.
-
-Targets are validated first: unknown keys, NaN and values <= 0 raise FitError naming the keys
-and bodies, and so do contradictions (an inside leg at or above the waist height, ...),
-targets whose multipliers a linear model puts far outside their bounds, and bodies the solver
-cannot reach within ACCURACY_MM (a multiplier at its bound, or keys that one template cannot
-set together), unless best_effort, which returns the nearest bodies found with their per-key
-residuals instead (aiming at what the bounds allow, so one impossible key does not drag the
-rest of the body along).
-
-What the mannequins cannot reach: a crotch curve from the waist down to the crotch's lowest
-point, where the front and back curves split, is at least as long as the crotch-to-waist
-rise (waist_height - inside_leg), and on these mannequins the front one stays some 10 mm
-longer still, as it crosses the belly (flat at the belly's bound) and the front of the seat
-between the legs. ANSUR II's crotch point is not that lowest point: its front crotch length
-is shorter than the rise for 5.1% of the men and 0.6% of the women. As the templates get them
-(`crowd.sizing.anthropometry.to_template`, which keeps each person's rise and scales what the belly
-and seat add to it), a few of ANSUR II's men still ask for a front curve shorter than the
-rise, which fit() refuses as contradictory without best_effort, and some more for one too
-close to it. The waist is the skeleton's (27% of the way from the hip joints to the neck
-joint), so the rise from the crotch to it is set by the crotch depth (the hip joints' height
-above the crotch, CROTCH_DEPTH_RANGE), which a few bodies need beyond its bounds. Where keys
-cannot all be met, the compromise is the nearest body in mm with the crotch curves weighted a
-tenth (COMPROMISE_WEIGHT), so those bodies keep their heights and girths and the curves take
-the miss. The mannequins reach every key within 1 mm for 99.6% of ANSUR II's women and 99.2%
-of its men (`benchmarks/bench_fit.py`). `Fit.why` says, per body and key missed, why.
+How the solver works, and what the mannequins cannot reach, is in `docs/sizing.md`.
 """
 
 from __future__ import annotations
@@ -553,7 +512,7 @@ def _solve(model: BodyModel, target: np.ndarray, tol: float, max_iter: int,
     """Multipliers (N, P) for targets (N, 21) mm, their measurements (N, 21) mm (float32
     proxies: about 0.1 um from float64) and the iterations run.
 
-    Steps 1-3 of the module docstring: the mean body by Newton, every body's first guess
+    Steps 1-3 of `docs/sizing.md` (the solver): the mean body by Newton, every body's first guess
     from the linear model there, then `_levenberg_broyden` on float32 proxies.
     """
     n, k = target.shape
