@@ -25,6 +25,11 @@ _GLSL = {
     "int": ("<i4", ()),
 }
 _SCALARS = ("uint", "int")
+# std430 sizes of the element types that buffers without a struct hold (a vec4 per vertex, a
+# mat4 per joint, a float per coefficient).
+VEC4_BYTES = np.dtype((_GLSL["vec4"][0], _GLSL["vec4"][1])).itemsize
+MAT4_BYTES = np.dtype((_GLSL["mat4"][0], _GLSL["mat4"][1])).itemsize
+FLOAT_BYTES = np.dtype("<f4").itemsize
 
 
 def _field(glsl: str) -> tuple[str, tuple[int, ...], str, str]:

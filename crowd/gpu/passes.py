@@ -85,7 +85,7 @@ class CrowdGPU:
         self.levels = lod.build_levels(template)
         self.use_lod = True
         self.indices = self.ctx.buffer(self.levels.indices.tobytes())
-        self.vertex_colors = self.ctx.buffer(reserve=16 * self.num_vertices)
+        self.vertex_colors = self.ctx.buffer(reserve=layout.VEC4_BYTES * self.num_vertices)
         self.vertex_colors.clear()
         self.use_vertex_colors = False
         self._upload_template()
@@ -133,13 +133,14 @@ class CrowdGPU:
 
     def _per_person_bytes(self) -> dict[str, int]:
         return {"INSTANCES": layout.INSTANCE.dtype.itemsize,
-                "PALETTE": 16 * layout.PALETTE_ROWS * self.num_joints,
-                "OUT_POSITIONS": 16 * self.stride,
-                "OUT_NORMALS": 16 * self.stride,
+                "PALETTE": layout.VEC4_BYTES * layout.PALETTE_ROWS * self.num_joints,
+                "OUT_POSITIONS": layout.VEC4_BYTES * self.stride,
+                "OUT_NORMALS": layout.VEC4_BYTES * self.stride,
                 "COMMANDS": layout.DRAW_COMMAND.dtype.itemsize,
-                **({"COEFFICIENTS": 4 * self.coef_stride, "BODY_NODES": 16 * self.num_nodes,
-                    "BODY_INVERSE_BIND": 64 * self.num_joints} if self.model is not None
-                   else {})}
+                **({"COEFFICIENTS": layout.FLOAT_BYTES * self.coef_stride,
+                    "BODY_NODES": layout.VEC4_BYTES * self.num_nodes,
+                    "BODY_INVERSE_BIND": layout.MAT4_BYTES * self.num_joints}
+                   if self.model is not None else {})}
 
     def chunks(self) -> list[Chunk]:
         """Split the people so every per-person range of a chunk fits a storage block and
@@ -316,7 +317,7 @@ class CrowdGPU:
 
     def _read(self, buf: moderngl.Buffer, first: int, count: int | None) -> np.ndarray:
         count = self.count - first if count is None else count
-        per = 16 * self.stride
+        per = layout.VEC4_BYTES * self.stride
         raw = buf.read(size=count * per, offset=first * per)
         a = np.frombuffer(raw, np.float32).reshape(count, self.stride, 4)
         return a[:, :self.num_vertices, :3].copy()
@@ -434,7 +435,7 @@ def template_basis(ctx: moderngl.Context, model, max_block: int
         prog[name].value = value
     prog["u_vertices"].value = v
     ta, tb = tangent_frames(t.normals)
-    per_row = 64 * v  # four vec4 per vertex
+    per_row = 4 * layout.VEC4_BYTES * v  # four vec4 per vertex
     if max(dv.nbytes, per_row) > max_block:
         raise ValueError(f"{t.name}: {v} vertices need {max(dv.nbytes, per_row)} bytes of "
                          f"deformation data in one storage block; this driver allows "
