@@ -1,38 +1,11 @@
 """Measuring bodies by rules that place each slice anew, vectorised over N bodies (§3.5.1).
 
-The analysis (`crowd.analysis.landmarks.analyse`) slices the template once and keeps every
-intersection point as the paper does (eq. 5): the cut edge (v_i, v_j) and where on it the plane
-crossed,
-as the fraction r of the edge from v_i (the paper's ratio |v_i - x| / |x - v_j| is r / (1 - r)).
-Unlike the paper's frozen proxies, a body is measured by the same rules that placed the
-template's slices, evaluated on the body itself: `Measurer.measure(positions, joints)` takes
-its bind-pose vertices and the joints of its skeleton, re-poses them into the canonical
-posture (`crowd.analysis.posture`, by the turn its own arms need), and
-
-- sets its levels and planes from its own joints, soles, crown and crotch (`Level`, `Plane`):
-  the waist 27% of the way from the hip joints to the neck joint, the thigh 1.8% of stature
-  below the crotch along the thigh bone, a wrist at the wrist joint, ...;
-- cuts each slice there from the template's slices kept round it (`Band`: a slice every
-  1.7 mm over the reach of the rule, `crowd.analysis.landmarks.BAND_STEP`): the one nearest the
-  body's plane is cut again by that plane on its own edges, the third edges of the triangles
-  it crosses and the edges at the same angle on its neighbours (`Measurer._cut`), which
-  gives the body's own section there, as a fresh slice of its mesh would;
-- reads lengths between joints from the joints (`Distance`), and curves between two levels
-  from the mid-sagittal section (`Curve`, whose stretches are clipped at the body's levels).
-
-So a body measures what a fresh analysis of its own mesh (`crowd measure` of a written
-avatar, which knows nothing of the template) measures: the two run the same rules. A body
-that is moved, rotated or scaled, skeleton with it, measures exactly as its template does,
-or exactly scaled.
-
-Girths are what a tape measures: the perimeter of the convex hull of the slice points in the
-slice's plane (`crowd.analysis.hull`); the plain polygon perimeter (eq. 6) is available with
-`girth="polygon"`. Each body's frame: up from the feet joints to the head joint, left across
-the hip and shoulder joints (`crowd.analysis.posture.body_axes`).
-
-Arrays are laid out coordinate- and point-major internally ((3, P, N): per coordinate, one
-row of N bodies per point), which keeps every step a plain array operation over N bodies at
-once, and every shift, selection or reduction over a loop's points one over whole rows.
+Entry points: `Measurer.measure(positions (N, V, 3), joints (N, J, 3))` -> (N, 21) mm, each
+body re-posed into the canonical posture (`crowd.analysis.posture`) and measured by the rules
+`crowd.analysis.landmarks` placed on its template, on its own joints and surface;
+`measure_proxies` and `measure_combinations` on the measurer's proxy rows, as the fit uses
+them; `slices` (one body's slice points); `loop_girth`. How a body's slices are cut anew and
+why it measures what a fresh analysis of its own mesh would: `docs/analysis.md`.
 """
 
 from __future__ import annotations

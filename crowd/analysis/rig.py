@@ -10,41 +10,10 @@ Z-up-to-Y-up root rotation of the Khronos samples, say) are deliberately not use
 up (feet to head) and front (where the toes point) are found from the geometry rather than
 assumed to be +Y and +Z; a body that is rotated, off the origin or not facing +Z works alike.
 
-Detection, in order:
-
-1. **Pelvis**: the joint where two leg chains and the spine branch, i.e. a joint with at least
-   three *long* child subtrees (reaching at least `LONG_REACH` of the skeleton's size, so the
-   fingers of a hand never count) one of which holds the chest.
-2. **Chest**: the first joint up that subtree with two long child subtrees (the arms). The path
-   pelvis -> chest is the spine; the chest's child that continues the pelvis -> chest direction
-   best is the neck chain, which goes on to the head.
-3. **Legs**: the pelvis's other long subtrees (the two reaching lowest when there are more).
-4. **Limb chains** are followed through the child that reaches furthest (so twist bones and
-   other short side branches are skipped) and stop at a joint where two or more child chains
-   branch (fingers, toes). Trailing end joints that no vertex follows (`*_End` sites) are
-   dropped. A bone split in series into two or more joints (MPFB's `upperarm01`,
-   `upperarm02`; Rigify's `thigh.L`, `thigh.L.001`) is one segment, taken by its first joint:
-   consecutive joints are one segment when their names suggest the same role, if the names
-   so grouped name upper arm, forearm and hand (thigh, calf, foot) once each and in order;
-   otherwise when the bones either side of the later one run within SPLIT_DEG, and upper arm
-   and forearm, or thigh and calf, are the two consecutive segments of greatest total length.
-   The segment before the upper arm is the clavicle, the one after the foot the toe.
-5. **Neck and head**: the head is the last joint of the neck chain (which stops where face
-   bones branch, before a bone that turns back down such as a jaw, and without end joints no
-   vertex follows); the neck is the chain's first joint, right above the chest where the arms
-   branch, and any joints between it and the head are the neck's own (a neck of two or three
-   joints).
-6. **Orientation**: up = feet -> head; the left-right axis from the hip and shoulder pairs;
-   front = the side the feet extend to (their vertices lie mostly ahead of the ankles). Left is
-   up x front, i.e. +X for a body that stands along +Y facing +Z (glTF convention).
-
-Each joint's LCS (paper §3.2.2): origin at the joint, +X along the bone towards its child (the
-role's child in the chain: thigh -> calf, spine_n -> neck, ...; for joints without a role the
-child reaching furthest), leaf joints continue their parent's direction; +Z is the body's front
-projected orthogonal to the bone and Y = Z x X, so frames agree between postures and templates.
-Where a bone runs within `PARALLEL_DEG` of the front (a toe bone pointing straight ahead) the
-projection is meaningless, and +Y is instead the body's up projected orthogonal to the bone
-(Z = X x Y): for a bone pointing exactly forward, Y = up and Z = the body's right.
+Entry points: `find_rig(template, mapping=None)` -> Rig (roles, bind-pose joint positions
+(J, 3), bone frames (J, 4, 4), body axes); `name_hint`; `load_mapping`. How each role is found
+(the pelvis, the chest, limb chains split in series, the neck, the body's axes) and each
+joint's frame is built: `docs/analysis.md`.
 """
 
 from __future__ import annotations
@@ -330,7 +299,7 @@ def _runs(sk: _Skeleton, chain: list[int], by_name: bool) -> list[list[int]]:
 
 
 def _split_limb(sk: _Skeleton, chain: list[int], arm: bool) -> dict[str, int] | str:
-    """Roles along a limb chain (see the module docstring, step 4): role -> joint, or why the
+    """Roles along a limb chain (`docs/analysis.md`, step 4): role -> joint, or why the
     chain is not a limb. The chain's segments (`_runs`) take the roles, each by its first
     joint. Names decide when, grouped by name, they name the three main segments once each,
     in order; otherwise the segments are grouped by geometry and the two longest consecutive

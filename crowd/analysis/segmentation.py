@@ -1,46 +1,9 @@
 """Mesh segmentation in the joints' LCS (paper §3.2.3-3.2.5): one segment id per vertex.
 
-The cuts are made in the T posture of §3.2.4 (`t_posture`): on each side the clavicle and the
-upper arm are turned about the body's front axis until their bones are horizontal, skinned by
-linear blend skinning. Arms that hang close to the body (A-pose) move away from the torso and
-thighs, and the vertices an arm drags along (a shoulder, the side of the chest) sit where any
-other binding of the same body puts them in that posture. Main regions, each taking its
-vertices from those still free, in this order:
-
-1. **head**: the vertices above the neck's base that mostly follow the head (its joints hold at
-   least MAJOR_WEIGHT), and those past the head joint's plane (x >= 0 in its LCS, whose +X
-   continues the neck: the paper's S_H) unless they mostly follow an arm or a leg. The plane
-   alone would cut off the jaw: the head joint sits at the skull's base, above the chin.
-2. **arms**: beyond the plane through the shoulder (in the T posture) tilted ARM_CUT_DEG from
-   the arm towards the head (the paper's 45° turn about the upper arm), among the vertices that
-   mostly follow the arm.
-3. **legs**: below the plane through the hip joints normal to the body's up, among the
-   vertices that mostly follow the legs; left or right by the side of the mid-hips they lie
-   on. (The paper splits in the pelvis joint's LCS, but a rig's pelvis joint need not sit
-   between the hips: a root 6 cm behind the body, whose bone to the spine leans forward,
-   tilted that plane into the buttocks.)
-4. **torso**: the rest.
-
-Then the smaller segments of each region along its chain (thigh, calf, foot; upper arm,
-forearm, hand; pelvis, spine_1..n, neck), from the leaf up: each takes the region's remaining
-vertices past the cut at its joint, and the root takes what is left. In a straight chain the cut
-at a joint is the paper's filter, the plane x = |bone| of the parent's LCS, so a segment spans
-0 <= x < |bone| of its own joint. Where two bones meet at an angle, their two perpendicular
-planes would leave a wedge unclaimed on one side and claimed twice on the other, so the cut is
-their mitre (the plane through the joint halfway between them) and neighbours share one
-boundary. Leaf joints continue their parent's direction: the hand begins at the wrist's plane,
-the foot (heel included) at the ankle's. The arms' own segments are cut in the bind pose, in
-their bind-pose LCS; the rest in the T posture, which leaves their joints where they are.
-
-Skin weights decide by majority only (MAJOR_WEIGHT), never by mere presence, and a limb's weight
-below DEFECT_WEIGHT does not move a vertex into the T posture, so the near-zero "defected"
-weights a hand-painted skin spreads over other limbs (§3.2.1) cannot pull a vertex into the
-wrong limb. Vertices at one position (UV or normal seams, `mesh.weld_map`) all take the label of
-the group's first vertex, so the segments never open a crack.
-
-The segment names are fixed (SEGMENTS) whatever the rig: the top spine joint's segment (where
-the arms branch) is the chest and the segments of the spine joints below it form the abdomen;
-`Segmentation.joint` keeps which joint took each vertex (which spine joint, say).
+Entry points: `segment(template, rig=None)` -> Segmentation (labels (V,) into SEGMENTS,
+regions (V,) into REGIONS, the joint that took each vertex, the T-posture positions);
+`segment_cuts(rig)` (the joints each segment is cut between); `t_posture`. Where the cuts go
+and why: `docs/analysis.md`. The segment names are fixed (SEGMENTS) whatever the rig.
 """
 
 from __future__ import annotations
@@ -217,7 +180,7 @@ def t_posture(template: Template, rig: Rig) -> tuple[np.ndarray, dict[str, np.nd
 
 
 def segment(template: Template, rig: Rig | None = None) -> Segmentation:
-    """Segment `template`'s bind pose (see the module docstring) with `rig`, found with
+    """Segment `template`'s bind pose (`docs/analysis.md`) with `rig`, found with
     `rig.find_rig` when None (which raises RigError for a skeleton that is not humanoid)."""
     rig = rig if rig is not None else find_rig(template)
     pos = template.positions.astype(np.float64)
