@@ -27,8 +27,8 @@ GIRTH_MODES = ("hull", "polygon")
 # temporaries to a few hundred MB.
 CHUNK_POINTS = 2_000_000
 # Chunks go to one thread per core: numpy lets go of the GIL inside each array operation, and
-# a chunk's operations are large enough that the threads spend most of their time there
-# (10,000 bodies on two cores: 1.5-1.8x). A chunk is never split below this many bodies.
+# a chunk's operations are large enough that the threads spend most of their time there. A
+# chunk is never split below this many bodies (smaller ones are overhead-bound).
 MIN_CHUNK_BODIES = 128
 # Rows x bodies per block where a chunk is gathered in blocks (3 coordinates x 128 KB:
 # well inside the 2 MB L2 with its inputs).

@@ -33,10 +33,8 @@ from .rig import SIDES, Rig
 
 # Degrees under the horizontal: near the templates' own bindings (the mannequins 45, the
 # MakeHuman bodies 47-49), so that a fitted body's arms stay clear of its chest, and low enough
-# that the same body bound in T-pose and re-posed here reads the chest as bound in A-pose does:
-# the male MakeHuman body's chest breadth at 45 / 50 / 55 degrees reads 1.1% / 0.5% / 0.2%
-# narrower from the T-pose binding (linear blend skinning folds the armpit skin a little on
-# the way down).
+# that the same body bound in T-pose reads its chest within 1% of its A-pose binding (the
+# angles tried: benchmarks/RESULTS.md, "Any humanoid rig").
 ARM_DEG = 50.0
 
 
