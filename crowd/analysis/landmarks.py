@@ -47,17 +47,14 @@ from .segmentation import REGION_ID, Segmentation, segment, segment_cuts
 # 0.268 for women, 0.273 for men (means of the public ANSUR II data).
 WAIST_FRACTION = 0.27
 # ANSUR II's buttock point (buttock height) lies this fraction of the way from the crotch up
-# to the omphalion: 0.26 for women, 0.20 for men (SD 0.09-0.10). The greatest protrusion of
-# the seat is where a tape goes, but on a flat seat it is no single level: on a fitted male
-# mannequin it fell 85 mm, and the girth with it, for a change of shape a tape would not see.
+# to the omphalion: 0.26 for women, 0.20 for men (SD 0.09-0.10). A level, not the seat's
+# greatest protrusion, which on a flat seat is no single level (RESULTS, Fitting).
 HIP_FRACTION = 0.23
 # The bust point lies this fraction of the way from the omphalion up to the neck joint
 # (ANSUR II chest height, the neck joint at cervicale - 15 mm): 0.48 for women, 0.53 for men
-# (SD 0.04-0.05). Taken a little under the women's: the female mannequin's bust point is at
-# 0.45, and the male mannequin's arms meet its chest only 24 mm above 0.48 (its armpits are
-# lower than ANSUR II's axilla), so that at 0.48, 2 of 200 fitted men's chest slices took in
-# their arms and 2 more could not be cut round; at 0.45, none of the 200. The neck joint
-# rather than the shoulders: raising the arms to a T-pose lifts the shoulder joints 25 mm.
+# (SD 0.04-0.05). Taken a little under the women's, where the female mannequin's bust point
+# is and where fitted men's chest slices stay clear of their arms (RESULTS, Fitting); from
+# the neck joint rather than the shoulders, which a T-pose binding lifts.
 CHEST_FRACTION = 0.45
 # Offsets as fractions of stature, so that a scaled body is sliced at scaled places:
 THIGH_BELOW_CROTCH = 0.018   # ANSUR's thigh girth is at the gluteal furrow (30 mm at 1.63 m)

@@ -5,12 +5,12 @@ animated body:
 
 1. a skeleton of 22 H-Anim-like joints placed from ANSUR II landmark heights and lengths
    (`crowd/data/ansur2_means.json`, written by `tools/ansur_means.py`);
-2. a smooth implicit body around it (`crowd.mannequin.sdf`: swept super-ellipses for torso and
-limbs,
-   ellipsoids for bust, buttocks, knees and head, round cones for thumb and nose, merged by
-   smooth minimums), whose girths are calibrated on slices of the field to the survey means;
-3. a closed manifold mesh of it (`crowd.mannequin.surface`: surface nets, projection onto the field,
-   tangential relaxation);
+2. a smooth implicit body around it (`crowd.mannequin.sdf`: swept super-ellipses for torso
+   and limbs, ellipsoids for bust, buttocks, knees and head, round cones for thumb and nose,
+   merged by smooth minimums), whose girths are calibrated on slices of the field to the
+   survey means;
+3. a closed manifold mesh of it (`crowd.mannequin.surface`: surface nets, projection onto the
+   field, tangential relaxation);
 4. skin weights from distances to the bones, restricted per body region, smoothed over the mesh,
    with a rig-like falloff at the shoulders: the torso below them follows the spine alone;
 5. looping `walk` (with forward root motion and an arm swing opposite to the legs) and `idle`

@@ -10,11 +10,11 @@ multivariate normal would put a 2.5 m woman or a negative girth in every few tho
 and cannot hold the girths' right skew; the copula does both at the cost of 21 x 201 numbers.
 The model is computed by `tools/ansur_stats.py` into `crowd/data/ansur2_stats.json`.
 
-Keys follow `crowd.analysis.landmarks.LANDMARKS`, which names the ANSUR II variable behind each
-(some are differences, e.g. waist_knee_length = waistheightomphalion - kneeheightmidpatella). Two
-keys
-have no ANSUR II variable — knee_girth and scye_length — so `ansur2` samples leave them out and
-a fitted body keeps them as its other measurements make them. The crotch curves and the chest
+Keys follow `crowd.analysis.catalogue.LANDMARKS`, which names the ANSUR II variable behind
+each (some are differences, e.g. waist_knee_length = waistheightomphalion -
+kneeheightmidpatella). Two keys have no ANSUR II variable — knee_girth and scye_length — so
+`ansur2` samples leave them out and a fitted body keeps them as its other measurements make
+them. The crotch curves and the chest
 width measure their variables otherwise than ANSUR did (`Landmark.relative`): samples and
 subjects keep the survey's values, and `to_template` turns them into a template's targets as
 ratios to the survey's mean (the curves: of what they add to the crotch-to-waist rise).

@@ -2,9 +2,9 @@
 
 `avatar(model, params)` builds the Template of one deformed body: the deformed bind-pose
 vertices and normals, the template's triangles and skin weights, the adapted skeleton (node
-rest translations and inverse bind matrices, `crowd.sizing.body.adapt_skeleton`) and the template's
-clips with their translation channels adapted, so any glTF viewer plays the template's own
-joint rotations on the new body.
+rest translations and inverse bind matrices, `crowd.sizing.body.adapt_skeleton`) and the
+template's clips with their translation channels adapted, so any glTF viewer plays the
+template's own joint rotations on the new body.
 
 Root motion (beyond the paper, whose conclusion names foot skating as the open problem): a
 longer-legged body covers more ground per step at the same joint angles. The translation
@@ -15,8 +15,8 @@ stays put. Other nodes' translation channels keep their animated offsets from th
 translation. `stance_slide` measures what is left of the skating.
 
 `write_avatar` is `crowd fit`: targets in, .glb and a JSON report out, every achieved value
-measured by a fresh analysis of the file as written (`crowd.analysis.landmarks.analyse`, as `crowd
-measure` does it).
+measured by a fresh analysis of the file as written (`crowd.analysis.landmarks.analyse`, as
+`crowd measure` does it).
 """
 
 from __future__ import annotations
