@@ -15,9 +15,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import CrowdError
+
 INTERPOLATIONS = ("STEP", "LINEAR", "CUBICSPLINE")
 PATHS = ("translation", "rotation", "scale")
 PATH_WIDTH = {"translation": 3, "rotation": 4, "scale": 3}
+
+
+class ClipError(CrowdError, KeyError):
+    """A clip asked for by a name the template does not have."""
+
+    def __str__(self) -> str:          # KeyError's own would quote the message
+        return str(self.args[0]) if self.args else ""
 
 
 @dataclass
@@ -113,11 +122,12 @@ class Template:
         return [self.node_names[i] for i in self.skin_joints]
 
     def clip(self, name: str) -> Clip:
-        """The clip called `name`; KeyError listing the clips there are otherwise."""
+        """The clip called `name`; ClipError (a KeyError) listing the clips there are
+        otherwise."""
         for c in self.clips:
             if c.name == name:
                 return c
-        raise KeyError(f"{self.name}: no clip {name!r}; clips: {[c.name for c in self.clips]}")
+        raise ClipError(f"{self.name}: no clip {name!r}; clips: {[c.name for c in self.clips]}")
 
     def check(self) -> None:
         """Raise ValueError if the arrays disagree in shape, dtype or range.

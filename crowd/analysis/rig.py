@@ -616,6 +616,8 @@ def load_mapping(path: str | Path) -> dict[str, str]:
         doc = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise RigError(str(path), f"not valid TOML: {exc}") from exc
+    except RecursionError:
+        raise RigError(str(path), "nested too deeply to be a role mapping") from None
     out: dict[str, str] = {}
     for key, value in doc.items():
         if key == "spine" and isinstance(value, list) and all(isinstance(v, str) for v in value):

@@ -10,6 +10,37 @@ from pathlib import Path
 from ..errors import CrowdError
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse whose errors are one line (`crowd sample: error: ...`), exit 2, as every other
+    error of the command line is."""
+
+    def error(self, message: str):
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _natural(minimum: int):
+    """An argparse type: an integer >= minimum."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
+        return value
+    parse.__name__ = f"integer >= {minimum}"
+    return parse
+
+
+def _glb(text: str) -> str:
+    """An argparse type for a .glb to write: the name is checked before any work is done."""
+    if not text.lower().endswith(".glb"):
+        raise argparse.ArgumentTypeError(f"{text}: avatars and mannequins are written as "
+                                         "binary glTF; the name must end in .glb")
+    return text
+
+
 def _size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(x) for x in text.lower().split("x"))
@@ -53,6 +84,9 @@ def cmd_mannequin(args: argparse.Namespace) -> int:
             print(f"wrote {path}")
         return 0
     out = Path(args.out or f"mannequin_{args.sex}{'_tpose' if args.pose == 't' else ''}.glb")
+    if out.suffix.lower() != ".glb":   # before the build, not after it
+        raise CrowdError(f"--out {out}: mannequins are written as binary glTF; the name must "
+                         "end in .glb")
     gltf_io.save(build_mannequin(args.sex, args.pose), out)
     print(f"wrote {out}")
     return 0
@@ -209,14 +243,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="crowd", description="Differently sized, animated people from one skinned template.")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("render", help="render a template, or a scene's crowd, at one time to a "
                                       "PNG")
     p.add_argument("--scene", help="a scene .toml: render its crowd on the GPU passes")
-    p.add_argument("--instances", type=int, help="with --scene: this many people instead")
+    p.add_argument("--instances", type=_natural(1),
+                   help="with --scene: this many people instead")
     p.add_argument("--template", help="a skinned .glb/.gltf (default: the female mannequin)")
     p.add_argument("--clip", help="clip to play (default: 'walk' if there is one, else the "
                                   "first clip; 'none' for the bind pose)")
@@ -231,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("mannequin", help="build the default mannequin as a skinned .glb")
     p.add_argument("--sex", choices=["female", "male"], default="female")
     p.add_argument("--pose", choices=["a", "t"], default="a", help="bind pose: A or T")
-    p.add_argument("--out", help="file to write (with --all: the folder)")
+    p.add_argument("--out", help="file to write, .glb (with --all: the folder)")
     p.add_argument("--all", action="store_true",
                    help="regenerate every shipped mannequin (scenes/mannequin_*.glb)")
     p.set_defaults(func=cmd_mannequin)
@@ -267,7 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "CSV (one person a row; needs --out-dir), or "
                         "ansur2:<female|male>:<SubjectId> for an ANSUR II subject. Keys not "
                         "given are predicted from the survey given those that are")
-    p.add_argument("--out", help="avatar .glb to write (never the template)")
+    p.add_argument("--out", type=_glb, help="avatar .glb to write (never the template)")
     p.add_argument("--out-dir", help="for a CSV of people: the folder for <id>.glb, <id>.json "
                                      "and index.csv")
     p.add_argument("--sex", choices=["female", "male"],
@@ -282,10 +317,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "unreachable or contradictory targets")
     p.set_defaults(func=cmd_fit)
     p = sub.add_parser("sample", help="sample people's target measurements from a survey")
-    p.add_argument("--count", type=int, required=True)
+    p.add_argument("--count", type=_natural(1), required=True)
     p.add_argument("--sex", choices=["female", "male", "mixed"], default="mixed")
     p.add_argument("--source", choices=["ansur2", "table2"], default="ansur2")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_natural(0), default=0)
     p.add_argument("--out", default="people.csv", help="CSV to write (one row per person)")
     p.add_argument("--plot", help="PNG of the samples' histograms over the survey's")
     p.set_defaults(func=cmd_sample)
@@ -295,7 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated crowd sizes (default 100,1000,5000)")
     p.add_argument("--template", help="template .glb (default: the female mannequin)")
     p.add_argument("--size", type=_size, help="framebuffer WIDTHxHEIGHT (default 640x360)")
-    p.add_argument("--frames", type=int, default=3, help="timed frames per size")
+    p.add_argument("--frames", type=_natural(1), default=3, help="timed frames per size")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--skin-only", action="store_true",
                    help="everyone the template's size: the skin pass only skins")
@@ -304,11 +339,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the crowd in a window (offscreen frames without a "
                                     "display)")
     p.add_argument("--scene", help="scene .toml (default: the shipped plaza)")
-    p.add_argument("--instances", type=int, help="people to show (default: the scene's count, "
-                                                 "fewer on a software renderer)")
-    p.add_argument("--seed", type=int, help="population seed (default: the scene's)")
+    p.add_argument("--instances", type=_natural(1),
+                   help="people to show (default: the scene's count, fewer on a software "
+                        "renderer)")
+    p.add_argument("--seed", type=_natural(0), help="population seed (default: the scene's)")
     p.add_argument("--size", type=_size, help="WIDTHxHEIGHT (default 1280x720)")
-    p.add_argument("--frames", type=int, help="run this many frames, then exit")
+    p.add_argument("--frames", type=_natural(1), help="run this many frames, then exit")
     p.add_argument("--screenshot", help="save the last frame to this PNG")
     p.add_argument("--out-dir", default="out/demo",
                    help="where frames go when there is no display")
@@ -317,20 +353,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """The command line; 0 on success, 2 with one line on stderr for any bad input (a flag,
+    a file, a field), 130 on Ctrl-C."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:          # --help, or argparse's own one-line error
+        return int(exc.code or 0)
     try:
         return args.func(args)
-    except CrowdError as exc:
-        print(f"crowd {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except (FileNotFoundError, IsADirectoryError, PermissionError) as exc:
-        print(f"crowd {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:
+        print(f"crowd {args.command}: interrupted", file=sys.stderr)
+        return 130
     except BrokenPipeError:
         # The reader went away (`crowd measure ... | head`): not an error of ours. Python
         # would report the flush of the closed stdout at exit, so point it at nothing.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except (CrowdError, OSError) as exc:   # OSError: a path that cannot be read or written
+        print(f"crowd {args.command}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

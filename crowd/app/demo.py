@@ -220,13 +220,14 @@ class CrowdView:
 def run_headless(scene: Path, instances: int | None, seed: int | None, size: tuple[int, int],
                  frames: int, out_dir: Path, screenshot: Path | None) -> Path:
     """Render `frames` frames at 30 fps of scene time into out_dir/frame_NNNN.png."""
+    from ..exchange.io_util import make_folder
     from ..exchange.png import write_png
     from ..gpu import context
     from ..gpu.passes import render_frame
 
     ctx = context.headless()
     view = CrowdView(ctx, scene, instances, seed, size)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    make_folder(out_dir)
     last = None
     for i in range(frames):
         t0 = _time.perf_counter()

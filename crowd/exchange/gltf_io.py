@@ -38,6 +38,8 @@ MAX_FILE_BYTES = 1 << 30  # bytes; a .glb, .gltf or .bin file larger than this i
 MAX_ELEMENTS = 1 << 26  # elements of an accessor with no bufferView (zeros plus sparse values)
 WEIGHT_SUM_TOL = 1e-5  # |sum of a vertex's weights - 1| above which it counts as unnormalised
 MATRIX_TOL = 1e-5  # residual of a node matrix re-built from its TRS, relative to its largest entry
+MAX_METRES = 1e4  # a node's rest translation farther than this from its parent is not a body's
+MIN_SCALE = 1e-6  # a node scale axis smaller than this (or larger than its inverse) is singular
 REST_BAKE_TOL = 1e-5  # how far joints' rest-world @ inverse-bind may differ and still be one move
 
 BYTE, UNSIGNED_BYTE, SHORT, UNSIGNED_SHORT, UNSIGNED_INT, FLOAT = 5120, 5121, 5122, 5123, 5125, 5126
@@ -546,12 +548,15 @@ def _hierarchy(r: _Reader, nodes: list, joints: np.ndarray) -> tuple[list[int], 
 
 
 def _rest_trs(r: _Reader, i: int, node: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rest (translation (3,), rotation xyzw (4,), scale (3,)) of nodes[i], float64."""
+    """Rest (translation (3,), rotation xyzw (4,), scale (3,)) of nodes[i], float64, each
+    checked to be one a Template can hold and a skeleton can invert (`_check_trs`)."""
     field = f"nodes[{i}]"
     if "matrix" not in node:
-        return (r.numbers(node, "translation", field, 3, [0.0, 0.0, 0.0]),
-                r.numbers(node, "rotation", field, 4, [0.0, 0.0, 0.0, 1.0]),
-                r.numbers(node, "scale", field, 3, [1.0, 1.0, 1.0]))
+        trs = (r.numbers(node, "translation", field, 3, [0.0, 0.0, 0.0]),
+               r.numbers(node, "rotation", field, 4, [0.0, 0.0, 0.0, 1.0]),
+               r.numbers(node, "scale", field, 3, [1.0, 1.0, 1.0]))
+        _check_trs(r, field, ("translation", "rotation", "scale"), *trs)
+        return trs
     if any(k in node for k in ("translation", "rotation", "scale")):
         raise r.fail(f"{field}.matrix", "set together with translation/rotation/scale; a node "
                                         "has one or the other")
@@ -560,7 +565,28 @@ def _rest_trs(r: _Reader, i: int, node: dict) -> tuple[np.ndarray, np.ndarray, n
     if np.abs(trs_matrix(t, q, s) - m).max() > MATRIX_TOL * max(1.0, np.abs(m).max()):
         raise r.fail(f"{field}.matrix", "is not translation * rotation * scale (it has shear "
                                         "or a projective row), which a Template cannot hold")
+    _check_trs(r, field, ("matrix",) * 3, t, q, s)
     return t, q, s
+
+
+def _check_trs(r: _Reader, field: str, names: tuple[str, str, str], t: np.ndarray,
+               q: np.ndarray, s: np.ndarray) -> None:
+    """A node's rest transform must survive float32 (a Template's precision), keep its
+    translation within MAX_METRES, have a rotation that normalises and a scale no axis of
+    which is (nearly) zero, which would make the skeleton's transforms singular."""
+    with np.errstate(over="ignore"):
+        t32 = t.astype(np.float32)
+    if not np.isfinite(t32).all() or np.abs(t).max() > MAX_METRES:
+        raise r.fail(f"{field}.{names[0]}", f"{t.tolist()} is not a position: expected finite "
+                                            f"metres within {MAX_METRES:g} of the origin")
+    n = float(np.linalg.norm(q))
+    if not 1e-6 < n < 1e6:
+        raise r.fail(f"{field}.{names[1]}", f"{q.tolist()} is not a rotation: expected a "
+                                            "quaternion of about unit length")
+    if np.abs(s).min() < MIN_SCALE or np.abs(s).max() > 1.0 / MIN_SCALE:
+        raise r.fail(f"{field}.{names[2]}", f"{s.tolist()} makes the node's transform "
+                                            f"singular: expected scales within {MIN_SCALE:g} "
+                                            f"and {1 / MIN_SCALE:g} in size")
 
 
 def _clips(r: _Reader, new_index: dict[int, int], num_nodes: int) -> tuple[list[Clip], int]:

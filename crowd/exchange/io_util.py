@@ -1,10 +1,13 @@
-"""Writing outputs without ever leaving a half-written file behind."""
+"""Writing outputs without ever leaving a half-written file behind: `atomic_write_bytes`,
+`atomic_write_text`, and `make_folder` for the folders they go in."""
 
 from __future__ import annotations
 
 import os
 import tempfile
 from pathlib import Path
+
+from ..errors import CrowdError
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
@@ -14,7 +17,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     stray temporary file, never a truncated output.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_folder(path.parent, path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         # mkstemp creates the file 0600; give the output the permissions a plain open() would.
@@ -31,6 +34,20 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def make_folder(folder: str | Path, for_path: str | Path | None = None) -> Path:
+    """Create `folder` (and its parents) if missing; CrowdError naming the output when a part
+    of the way is a file, not a folder."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        blocked = next((p for p in [folder, *folder.parents] if p.exists() and not p.is_dir()),
+                       folder)
+        raise CrowdError(f"{for_path or folder}: cannot write there: {blocked} is a file, not "
+                         "a folder") from None
+    return folder
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:

@@ -1038,9 +1038,10 @@ FILES = {("female", "a"): "mannequin_female.glb", ("male", "a"): "mannequin_male
 def write_mannequins(out_dir: str | Path) -> list[Path]:
     """Build and save the four shipped mannequins into out_dir; returns their paths."""
     from ..exchange import gltf_io
+    from ..exchange.io_util import make_folder
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    make_folder(out)
     paths = []
     for (sex, pose), fname in FILES.items():
         path = out / fname

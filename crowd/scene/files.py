@@ -49,6 +49,7 @@ lanes, watching.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -196,6 +197,8 @@ def load_scene(path: str | Path) -> Scene:
         doc = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(path, "(syntax)", str(exc)) from None
+    except RecursionError:
+        raise SceneError(path, "(syntax)", "nested too deeply to be a scene file") from None
     known = {"scene", "templates", "population", "layout", "motion", "camera"}
     for key in doc:
         if key not in known:
@@ -253,10 +256,11 @@ def load_scene(path: str | Path) -> Scene:
         raise m.fail("clips", f"expected a non-empty list of clip names, got {clips!r}")
     weights = m.get("weights", [1.0] * len(clips))
     if (not isinstance(weights, list) or len(weights) != len(clips)
-            or not all(isinstance(w, int | float) and not isinstance(w, bool) and w >= 0
-                       for w in weights) or sum(weights) <= 0):
-        raise m.fail("weights", f"expected {len(clips)} non-negative numbers, not all zero, "
-                                f"one per clip; got {weights!r}")
+            or not all(isinstance(w, int | float) and not isinstance(w, bool)
+                       and math.isfinite(w) and w >= 0 for w in weights)
+            or not 0 < math.fsum(weights) < math.inf):
+        raise m.fail("weights", f"expected {len(clips)} finite non-negative numbers, not all "
+                                f"zero, one per clip; got {weights!r}")
     speed = m.vector("speed", (0.9, 1.1), 2)
     if not 0 < speed[0] <= speed[1] <= 10:
         raise m.fail("speed", f"expected 0 < low <= high <= 10, got {list(speed)}")

@@ -30,7 +30,7 @@ import numpy as np
 from ..analysis.landmarks import KEYS, analyse
 from ..errors import CrowdError
 from ..exchange import gltf_io
-from ..exchange.io_util import atomic_write_text
+from ..exchange.io_util import atomic_write_text, make_folder
 from ..motion.animation import sample_clip
 from ..motion.skinning import global_matrices, joint_palette, linear_blend_skin, local_matrices
 from ..template import Channel, Clip, Template
@@ -448,7 +448,7 @@ def write_avatars(template: str | Path, request: Request, out_dir: str | Path,
     model = build_model(gltf_io.load(template))
     completed = request_targets(model, request)
     fitted = fit(model, completed[0], best_effort=best_effort, predicted=completed[1])
-    out_dir.mkdir(parents=True, exist_ok=True)
+    make_folder(out_dir)
     lines = ["id,sex,avatar,report,converged,max_error_mm"]
     for i, pid in enumerate(request.ids):
         name = "".join(c if c.isalnum() or c in "-_." else "_" for c in str(pid)) or str(i)

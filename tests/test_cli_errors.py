@@ -1,0 +1,106 @@
+"""Bad command lines and bad files end in one line on stderr and exit 2, never a traceback, and
+write nothing (issue 23, part 1). Each case runs `crowd.app.cli.main(argv)` in-process."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from crowd.app import cli
+from crowd.exchange import gltf_io
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = ROOT / "scenes"
+FEMALE = SCENES / "mannequin_female.glb"
+
+
+def _broken_template(out: Path, node: int, field: str, value) -> Path:
+    """The female mannequin written to `out` with one node's rest transform replaced in the
+    GLB's JSON chunk (so that the bad value reaches our reader as written)."""
+    gltf_io.save(gltf_io.load(FEMALE), out)
+    data = out.read_bytes()
+    # GLB: 12-byte header, then the JSON chunk (length, type, bytes).
+    n = int.from_bytes(data[12:16], "little")
+    doc = json.loads(data[20:20 + n])
+    doc["nodes"][node][field] = value
+    text = json.dumps(doc).encode()
+    text += b" " * (-len(text) % 4)
+    rest = data[20 + n:]
+    body = len(text).to_bytes(4, "little") + data[16:20] + text + rest
+    total = 12 + len(body)
+    out.write_bytes(data[:8] + total.to_bytes(4, "little") + body)
+    return out
+
+
+def _deep(kind: str, depth: int = 100_000) -> str:
+    if kind == "json":
+        return "[" * depth + "]" * depth
+    return "a = " + "[" * depth + "]" * depth + "\n"
+
+
+def _cases(tmp_path: Path) -> dict[str, list[str]]:
+    _broken_template(tmp_path / "zero_scale.glb", 1, "scale", [0.0, 0.0, 0.0])
+    _broken_template(tmp_path / "huge.glb", 1, "translation", [1e308, 0.0, 0.0])
+    deep_json = tmp_path / "deep.json"
+    deep_json.write_text(_deep("json"))
+    deep_toml = tmp_path / "deep.toml"
+    deep_toml.write_text(_deep("toml"))
+    inf_weights = tmp_path / "inf.toml"
+    inf_weights.write_text((SCENES / "small.toml").read_text().replace(
+        "weights = [0.5, 0.5]", "weights = [inf, 1.0]"))
+    shutil.copy(FEMALE, tmp_path / "mannequin_female.glb")
+    shutil.copy(SCENES / "mannequin_male.glb", tmp_path / "mannequin_male.glb")
+    out = tmp_path / "out"
+    return {
+        "zero scale, measure": ["measure", str(tmp_path / "zero_scale.glb")],
+        "zero scale, segment": ["segment", str(tmp_path / "zero_scale.glb"),
+                                "--out", str(out / "seg.png")],
+        "float32 overflow": ["measure", str(tmp_path / "huge.glb")],
+        "unknown clip": ["render", "--clip", "moonwalk", "--out", str(out / "r.png")],
+        "no instances": ["render", "--scene", str(SCENES / "small.toml"), "--instances", "0",
+                         "--out", str(out / "c.png")],
+        "inf weights": ["render", "--scene", str(inf_weights), "--out", str(out / "c.png")],
+        "deep targets": ["fit", str(FEMALE), "--targets", str(deep_json),
+                         "--out", str(out / "a.glb")],
+        "deep roles": ["measure", str(FEMALE), "--roles", str(deep_toml)],
+        "deep scene": ["render", "--scene", str(deep_toml), "--out", str(out / "c.png")],
+        "negative seed": ["sample", "--count", "3", "--seed", "-1",
+                          "--out", str(out / "p.csv")],
+        "out under a file": ["sample", "--count", "3", "--out", str(FEMALE) + "/x.csv"],
+        "fit to .gltf": ["fit", str(FEMALE), "--targets", "ansur2:female:10037",
+                         "--out", str(out / "a.gltf")],
+        "mannequin to .gltf": ["mannequin", "--sex", "female", "--out", str(out / "m.gltf")],
+        "zero frames": ["bench", "--instances", "2", "--frames", "0"],
+    }
+
+
+CASE_NAMES = ["zero scale, measure", "zero scale, segment", "float32 overflow", "unknown clip",
+              "no instances", "inf weights", "deep targets", "deep roles", "deep scene",
+              "negative seed", "out under a file", "fit to .gltf", "mannequin to .gltf",
+              "zero frames"]
+
+
+@pytest.mark.parametrize("case", CASE_NAMES)
+def test_a_bad_command_line_exits_2_with_one_line(case, tmp_path, capsys):
+    argv = _cases(tmp_path)[case]
+    before = {p for p in tmp_path.rglob("*")}
+    rc = cli.main(argv)
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2, (case, rc, err)
+    assert "Traceback" not in err
+    assert len(lines) == 1 and lines[0].startswith(f"crowd {argv[0]}: error: "), lines
+    assert {p for p in tmp_path.rglob("*")} == before, "something was written"
+
+
+def test_ctrl_c_exits_130_with_one_line(monkeypatch, capsys):
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "cmd_sample", interrupted)
+    assert cli.main(["sample", "--count", "3"]) == 130
+    err = capsys.readouterr().err
+    assert err.strip() == "crowd sample: interrupted"
