@@ -51,6 +51,9 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
     inf_weights = tmp_path / "inf.toml"
     inf_weights.write_text((SCENES / "small.toml").read_text().replace(
         "weights = [0.5, 0.5]", "weights = [inf, 1.0]"))
+    nan_phase = tmp_path / "nan.toml"
+    nan_phase.write_text((SCENES / "small.toml").read_text().replace(
+        'phase = "random"', "phase = nan"))
     shutil.copy(FEMALE, tmp_path / "mannequin_female.glb")
     shutil.copy(SCENES / "mannequin_male.glb", tmp_path / "mannequin_male.glb")
     out = tmp_path / "out"
@@ -63,6 +66,9 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
         "no instances": ["render", "--scene", str(SCENES / "small.toml"), "--instances", "0",
                          "--out", str(out / "c.png")],
         "inf weights": ["render", "--scene", str(inf_weights), "--out", str(out / "c.png")],
+        "nan phase": ["render", "--scene", str(nan_phase), "--out", str(out / "c.png")],
+        "nan time": ["render", "--time", "nan", "--out", str(out / "r.png")],
+        "inf time": ["render", "--time", "inf", "--out", str(out / "r.png")],
         "deep targets": ["fit", str(FEMALE), "--targets", str(deep_json),
                          "--out", str(out / "a.glb")],
         "deep roles": ["measure", str(FEMALE), "--roles", str(deep_toml)],
@@ -78,7 +84,8 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
 
 
 CASE_NAMES = ["zero scale, measure", "zero scale, segment", "float32 overflow", "unknown clip",
-              "no instances", "inf weights", "deep targets", "deep roles", "deep scene",
+              "no instances", "inf weights", "nan phase", "nan time", "inf time",
+              "deep targets", "deep roles", "deep scene",
               "negative seed", "out under a file", "fit to .gltf", "mannequin to .gltf",
               "zero frames"]
 

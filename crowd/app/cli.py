@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -31,6 +32,17 @@ def _natural(minimum: int):
         return value
     parse.__name__ = f"integer >= {minimum}"
     return parse
+
+
+def _seconds(text: str) -> float:
+    """An argparse type: a finite number of seconds (nan or inf would draw nothing)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number of seconds, got {text!r}")
+    return value
 
 
 def _glb(text: str) -> str:
@@ -255,7 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--template", help="a skinned .glb/.gltf (default: the female mannequin)")
     p.add_argument("--clip", help="clip to play (default: 'walk' if there is one, else the "
                                   "first clip; 'none' for the bind pose)")
-    p.add_argument("--time", type=float, default=0.35, help="seconds into the clip")
+    p.add_argument("--time", type=_seconds, default=0.35, help="seconds into the clip")
     p.add_argument("--size", type=_size, help="WIDTHxHEIGHT pixels (default 800x1000, "
                                                "scenes 1280x720)")
     p.add_argument("--view", default="three_quarter",

@@ -265,8 +265,10 @@ def load_scene(path: str | Path) -> Scene:
     if not 0 < speed[0] <= speed[1] <= 10:
         raise m.fail("speed", f"expected 0 < low <= high <= 10, got {list(speed)}")
     phase = m.get("phase", "random")
-    if phase != "random" and (isinstance(phase, bool) or not isinstance(phase, int | float)):
-        raise m.fail("phase", f"expected \"random\" or seconds, got {phase!r}")
+    if phase != "random" and (isinstance(phase, bool) or not isinstance(phase, int | float)
+                              or not math.isfinite(phase)):
+        raise m.fail("phase", f"expected \"random\" or a finite number of seconds, got "
+                              f"{phase!r}")
     m.finish()
 
     c = _table(path, doc, "camera")
