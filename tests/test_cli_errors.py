@@ -35,6 +35,22 @@ def _broken_template(out: Path, node: int, field: str, value) -> Path:
     return out
 
 
+def _changed_template(out: Path, change) -> Path:
+    """The female mannequin saved to `out` after change(template) edits its arrays."""
+    tpl = gltf_io.load(FEMALE)
+    change(tpl)
+    gltf_io.save(tpl, out)
+    return out
+
+
+def _far_vertex(t) -> None:
+    t.positions[0] = (3e38, 0.0, 0.0)
+
+
+def _huge_inverse_bind(t) -> None:
+    t.inverse_bind[0, :3, :3] *= 1e30
+
+
 def _deep(kind: str, depth: int = 100_000) -> str:
     if kind == "json":
         return "[" * depth + "]" * depth
@@ -44,6 +60,8 @@ def _deep(kind: str, depth: int = 100_000) -> str:
 def _cases(tmp_path: Path) -> dict[str, list[str]]:
     _broken_template(tmp_path / "zero_scale.glb", 1, "scale", [0.0, 0.0, 0.0])
     _broken_template(tmp_path / "huge.glb", 1, "translation", [1e308, 0.0, 0.0])
+    _changed_template(tmp_path / "far.glb", _far_vertex)
+    _changed_template(tmp_path / "ibm.glb", _huge_inverse_bind)
     deep_json = tmp_path / "deep.json"
     deep_json.write_text(_deep("json"))
     deep_toml = tmp_path / "deep.toml"
@@ -62,6 +80,10 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
         "zero scale, segment": ["segment", str(tmp_path / "zero_scale.glb"),
                                 "--out", str(out / "seg.png")],
         "float32 overflow": ["measure", str(tmp_path / "huge.glb")],
+        "vertex at 3e38": ["render", "--template", str(tmp_path / "far.glb"),
+                           "--out", str(out / "r.png")],
+        "inverse bind x 1e30": ["render", "--template", str(tmp_path / "ibm.glb"),
+                                "--out", str(out / "r.png")],
         "unknown clip": ["render", "--clip", "moonwalk", "--out", str(out / "r.png")],
         "no instances": ["render", "--scene", str(SCENES / "small.toml"), "--instances", "0",
                          "--out", str(out / "c.png")],
@@ -83,7 +105,8 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
     }
 
 
-CASE_NAMES = ["zero scale, measure", "zero scale, segment", "float32 overflow", "unknown clip",
+CASE_NAMES = ["zero scale, measure", "zero scale, segment", "float32 overflow",
+              "vertex at 3e38", "inverse bind x 1e30", "unknown clip",
               "no instances", "inf weights", "nan phase", "nan time", "inf time",
               "deep targets", "deep roles", "deep scene",
               "negative seed", "out under a file", "fit to .gltf", "mannequin to .gltf",

@@ -384,6 +384,11 @@ def _primitive(r: _Reader, prim, field: str, num_joints: int, skin_field: str) -
                                              "JOINTS_0 and WEIGHTS_0")
     positions = r.accessor(attrs["POSITION"], f"{afield}.POSITION", ("VEC3",), _FLOAT)
     _finite(r, positions, f"{afield}.POSITION", "vertices")
+    far = np.nonzero(np.abs(positions).max(axis=1) > MAX_METRES)[0] if positions.size else []
+    if len(far):
+        raise r.fail(f"{afield}.POSITION", f"{len(far)} vertices lie farther than "
+                                           f"{MAX_METRES:g} from the origin (first: {far[0]}, "
+                                           f"{positions[far[0]].tolist()}); not a body's")
     v = positions.shape[0]
 
     def attribute(name: str, types, allowed) -> np.ndarray:
@@ -492,7 +497,18 @@ def _skin(r: _Reader, index: int, num_nodes: int) -> tuple[np.ndarray, np.ndarra
     if flat.shape[0] < j:
         raise r.fail(ref, f"{flat.shape[0]} matrices for {j} joints")
     _finite(r, flat, ref, "matrices")
-    return np.asarray(joints, dtype=np.int64), from_gltf(flat[:j])
+    ibm = from_gltf(flat[:j])
+    # An inverse bind matrix is a joint's inverse rest placement: its rotation-scale part is
+    # as well conditioned as the node scales (MIN_SCALE) allow, its translation within reach.
+    lin = ibm[:, :3, :3]
+    sv = np.linalg.svd(lin, compute_uv=False)                       # (J, 3)
+    bad = np.nonzero((sv[:, -1] < MIN_SCALE) | (sv[:, 0] > 1.0 / MIN_SCALE)
+                     | (np.abs(ibm[:, :3, 3]).max(axis=1) > MAX_METRES / MIN_SCALE))[0]
+    if bad.size:
+        raise r.fail(ref, f"{bad.size} matrices are singular or scaled past "
+                          f"{1 / MIN_SCALE:g} (first: joint {bad[0]}); expected a joint's "
+                          "inverse rest placement")
+    return np.asarray(joints, dtype=np.int64), ibm
 
 
 def _hierarchy(r: _Reader, nodes: list, joints: np.ndarray) -> tuple[list[int], np.ndarray]:
