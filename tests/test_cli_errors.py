@@ -69,6 +69,12 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
     inf_weights = tmp_path / "inf.toml"
     inf_weights.write_text((SCENES / "small.toml").read_text().replace(
         "weights = [0.5, 0.5]", "weights = [inf, 1.0]"))
+    far_eye = tmp_path / "far_eye.toml"
+    far_eye.write_text((SCENES / "small.toml").read_text().replace(
+        "eye = [0.0, 3.2, 11.0]", "eye = [0.0, 3.2, 1e30]"))
+    away = tmp_path / "away.toml"
+    away.write_text((SCENES / "small.toml").read_text().replace(
+        "target = [0.0, 0.9, 0.0]", "target = [0.0, 0.9, 50.0]"))
     nan_phase = tmp_path / "nan.toml"
     nan_phase.write_text((SCENES / "small.toml").read_text().replace(
         'phase = "random"', "phase = nan"))
@@ -88,6 +94,8 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
         "no instances": ["render", "--scene", str(SCENES / "small.toml"), "--instances", "0",
                          "--out", str(out / "c.png")],
         "inf weights": ["render", "--scene", str(inf_weights), "--out", str(out / "c.png")],
+        "eye at 1e30": ["render", "--scene", str(far_eye), "--out", str(out / "c.png")],
+        "nobody in view": ["render", "--scene", str(away), "--out", str(out / "c.png")],
         "nan phase": ["render", "--scene", str(nan_phase), "--out", str(out / "c.png")],
         "nan time": ["render", "--time", "nan", "--out", str(out / "r.png")],
         "inf time": ["render", "--time", "inf", "--out", str(out / "r.png")],
@@ -107,7 +115,8 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
 
 CASE_NAMES = ["zero scale, measure", "zero scale, segment", "float32 overflow",
               "vertex at 3e38", "inverse bind x 1e30", "unknown clip",
-              "no instances", "inf weights", "nan phase", "nan time", "inf time",
+              "no instances", "inf weights", "eye at 1e30", "nobody in view", "nan phase",
+              "nan time", "inf time",
               "deep targets", "deep roles", "deep scene",
               "negative seed", "out under a file", "fit to .gltf", "mannequin to .gltf",
               "zero frames"]

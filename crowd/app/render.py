@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import CrowdError
 from ..template import Template
 from ..view.camera import Camera
 
@@ -82,6 +83,10 @@ def render_scene(scene: str | Path, instances: int | None = None, time: float = 
     cam = scene_camera(sc, *size)
     rgb = render_frame(pipelines, time, cam)
     drawn = int(sum(p.visible().sum() for p in pipelines))
+    people = sum(p.count for p in pipelines)
     for p in pipelines:
         p.release()
+    if people and not drawn:   # a scene always has people (count >= 1): a blank frame is wrong
+        raise CrowdError(f"{scene}: the camera sees none of the scene's {people} people at "
+                         f"t = {time:g} s; nothing written (check [camera] and [layout])")
     return write_png(out, rgb), drawn

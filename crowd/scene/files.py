@@ -58,6 +58,10 @@ import numpy as np
 
 from ..errors import CrowdError
 
+# Every place a scene names (camera, area, lanes) lies within this of the origin (m): a
+# frame or a lane farther out is no scene anyone can see.
+MAX_METRES = 1e4
+
 SOURCES = ("ansur2", "table2", "template")
 LAYOUTS = ("grid", "random", "paths")
 MAX_PEOPLE = 1_000_000
@@ -160,6 +164,9 @@ class _Fields:
             raise self.fail(key, f"expected {n} numbers, got {v!r}")
         if not np.all(np.isfinite(v)):
             raise self.fail(key, f"expected finite numbers, got {v!r}")
+        if np.abs(np.asarray(v, dtype=np.float64)).max() > MAX_METRES:
+            raise self.fail(key, f"expected places within {MAX_METRES:g} m of the origin, got "
+                                 f"{v!r}")
         return tuple(float(x) for x in v)
 
     def finish(self) -> None:
