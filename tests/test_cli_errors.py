@@ -66,18 +66,18 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
     deep_json.write_text(_deep("json"))
     deep_toml = tmp_path / "deep.toml"
     deep_toml.write_text(_deep("toml"))
-    inf_weights = tmp_path / "inf.toml"
-    inf_weights.write_text((SCENES / "small.toml").read_text().replace(
-        "weights = [0.5, 0.5]", "weights = [inf, 1.0]"))
-    far_eye = tmp_path / "far_eye.toml"
-    far_eye.write_text((SCENES / "small.toml").read_text().replace(
-        "eye = [0.0, 3.2, 11.0]", "eye = [0.0, 3.2, 1e30]"))
-    away = tmp_path / "away.toml"
-    away.write_text((SCENES / "small.toml").read_text().replace(
-        "target = [0.0, 0.9, 0.0]", "target = [0.0, 0.9, 50.0]"))
-    nan_phase = tmp_path / "nan.toml"
-    nan_phase.write_text((SCENES / "small.toml").read_text().replace(
-        'phase = "random"', "phase = nan"))
+    small = (SCENES / "small.toml").read_text()
+
+    def scene(name: str, line: str, instead: str) -> Path:
+        """scenes/small.toml with one line changed, beside copies of its mannequins."""
+        assert line in small
+        (tmp_path / name).write_text(small.replace(line, instead))
+        return tmp_path / name
+
+    inf_weights = scene("inf.toml", "weights = [0.5, 0.5]", "weights = [inf, 1.0]")
+    far_eye = scene("far_eye.toml", "eye = [0.0, 3.2, 11.0]", "eye = [0.0, 3.2, 1e30]")
+    away = scene("away.toml", "target = [0.0, 0.9, 0.0]", "target = [0.0, 0.9, 50.0]")
+    nan_phase = scene("nan.toml", 'phase = "random"', "phase = nan")
     shutil.copy(FEMALE, tmp_path / "mannequin_female.glb")
     shutil.copy(SCENES / "mannequin_male.glb", tmp_path / "mannequin_male.glb")
     out = tmp_path / "out"
