@@ -4,6 +4,7 @@ write nothing (issue 23, part 1). Each case runs `crowd.app.cli.main(argv)` in-p
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -78,6 +79,7 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
     far_eye = scene("far_eye.toml", "eye = [0.0, 3.2, 11.0]", "eye = [0.0, 3.2, 1e30]")
     away = scene("away.toml", "target = [0.0, 0.9, 0.0]", "target = [0.0, 0.9, 50.0]")
     nan_phase = scene("nan.toml", 'phase = "random"', "phase = nan")
+    os.mkfifo(tmp_path / "fifo.glb")
     shutil.copy(FEMALE, tmp_path / "mannequin_female.glb")
     shutil.copy(SCENES / "mannequin_male.glb", tmp_path / "mannequin_male.glb")
     out = tmp_path / "out"
@@ -90,6 +92,8 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
                            "--out", str(out / "r.png")],
         "inverse bind x 1e30": ["render", "--template", str(tmp_path / "ibm.glb"),
                                 "--out", str(out / "r.png")],
+        "endless file": ["measure", "/dev/zero"],
+        "a FIFO": ["measure", str(tmp_path / "fifo.glb")],
         "unknown clip": ["render", "--clip", "moonwalk", "--out", str(out / "r.png")],
         "no instances": ["render", "--scene", str(SCENES / "small.toml"), "--instances", "0",
                          "--out", str(out / "c.png")],
@@ -114,7 +118,7 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
 
 
 CASE_NAMES = ["zero scale, measure", "zero scale, segment", "float32 overflow",
-              "vertex at 3e38", "inverse bind x 1e30", "unknown clip",
+              "vertex at 3e38", "inverse bind x 1e30", "endless file", "a FIFO", "unknown clip",
               "no instances", "inf weights", "eye at 1e30", "nobody in view", "nan phase",
               "nan time", "inf time",
               "deep targets", "deep roles", "deep scene",

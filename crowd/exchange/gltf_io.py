@@ -17,6 +17,7 @@ import contextlib
 import heapq
 import json
 import os
+import stat
 import struct
 import urllib.parse
 import warnings
@@ -81,6 +82,23 @@ def _kind(ctype: int, normalized: bool) -> str:
     return f"normalised {name}" if normalized else name
 
 
+def _read_regular(path: Path, limit: int, fail) -> bytes:
+    """At most `limit` bytes of a regular file; fail(why) for anything else (a FIFO would
+    block, /dev/zero never ends, and neither reports a size to check first) or for a file
+    longer than MAX_FILE_BYTES."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except OSError as exc:
+        raise fail(f"cannot be opened ({exc.strerror})") from None
+    with os.fdopen(fd, "rb") as fh:
+        if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
+            raise fail("is not a regular file")
+        data = fh.read(min(limit, MAX_FILE_BYTES) + 1)
+    if len(data) > MAX_FILE_BYTES:
+        raise fail(f"over {MAX_FILE_BYTES} bytes; larger files are refused")
+    return data[:limit]
+
+
 class _Reader:
     """The JSON of one glTF file and lazy, checked access to its buffers and accessors."""
 
@@ -88,10 +106,7 @@ class _Reader:
         self.path = path
         self._bin: memoryview | None = None
         self._buffers: dict[int, memoryview] = {}
-        size = path.stat().st_size
-        if size > MAX_FILE_BYTES:
-            raise self.fail("file", f"{size} bytes; files over {MAX_FILE_BYTES} are refused")
-        data = path.read_bytes()
+        data = _read_regular(path, MAX_FILE_BYTES, lambda why: self.fail("file", why))
         text = self._split_glb(data) if data[:4] == b"glTF" else memoryview(data)
         try:
             doc = json.loads(bytes(text).decode("utf-8-sig"))
@@ -241,11 +256,10 @@ class _Reader:
         if length > MAX_FILE_BYTES:
             raise self.fail(field, f"byteLength {length}; files over {MAX_FILE_BYTES} bytes are "
                                    "refused")
-        size = target.stat().st_size
-        if size < length:
-            raise self.fail(field, f"{uri!r} has {size} bytes, byteLength says {length}")
-        with open(target, "rb") as fh:
-            return fh.read(length)
+        data = _read_regular(target, length, lambda why: self.fail(field, f"{uri!r}: {why}"))
+        if len(data) < length:
+            raise self.fail(field, f"{uri!r} has {len(data)} bytes, byteLength says {length}")
+        return data
 
     def _elements(self, ref: dict, field: str, count: int, dtype: np.dtype, width: int, *,
                   strided: bool) -> np.ndarray:
@@ -536,11 +550,13 @@ def _hierarchy(r: _Reader, nodes: list, joints: np.ndarray) -> tuple[list[int], 
     keep: set[int] = set()
     for j in joints.tolist():
         chain: list[int] = []
+        on_chain: set[int] = set()      # a set beside the list: the cycle test stays O(1)
         k = j
         while k != -1 and k not in keep:
-            if k in chain:
+            if k in on_chain:
                 raise r.fail(f"nodes[{k}].children", "the children form a cycle")
             chain.append(k)
+            on_chain.add(k)
             k = parent[k]
         keep.update(chain)
     kids: dict[int, list[int]] = {k: [] for k in keep}
