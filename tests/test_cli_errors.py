@@ -80,6 +80,8 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
     away = scene("away.toml", "target = [0.0, 0.9, 0.0]", "target = [0.0, 0.9, 50.0]")
     nan_phase = scene("nan.toml", 'phase = "random"', "phase = nan")
     os.mkfifo(tmp_path / "fifo.glb")
+    targets = tmp_path / "targets.json"
+    targets.write_text(json.dumps({"body_height": 1650.0}))
     shutil.copy(FEMALE, tmp_path / "mannequin_female.glb")
     shutil.copy(SCENES / "mannequin_male.glb", tmp_path / "mannequin_male.glb")
     out = tmp_path / "out"
@@ -110,6 +112,8 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
         "negative seed": ["sample", "--count", "3", "--seed", "-1",
                           "--out", str(out / "p.csv")],
         "out under a file": ["sample", "--count", "3", "--out", str(FEMALE) + "/x.csv"],
+        "report over the targets": ["fit", str(FEMALE), "--targets", str(targets),
+                                    "--out", str(out / "a.glb"), "--report", str(targets)],
         "fit to .gltf": ["fit", str(FEMALE), "--targets", "ansur2:female:10037",
                          "--out", str(out / "a.gltf")],
         "mannequin to .gltf": ["mannequin", "--sex", "female", "--out", str(out / "m.gltf")],
@@ -122,7 +126,8 @@ CASE_NAMES = ["zero scale, measure", "zero scale, segment", "float32 overflow",
               "no instances", "inf weights", "eye at 1e30", "nobody in view", "nan phase",
               "nan time", "inf time",
               "deep targets", "deep roles", "deep scene",
-              "negative seed", "out under a file", "fit to .gltf", "mannequin to .gltf",
+              "negative seed", "out under a file", "report over the targets", "fit to .gltf",
+              "mannequin to .gltf",
               "zero frames"]
 
 
