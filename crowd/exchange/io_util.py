@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import os
+import stat
 import tempfile
 from pathlib import Path
 
@@ -14,16 +15,21 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     """Write data to a temporary file beside path, then rename it over path.
 
     A reader sees the old file or the new one, never a partial one; a crash leaves at most a
-    stray temporary file, never a truncated output.
+    stray temporary file, never a truncated output. A file replaced keeps its mode.
     """
     path = Path(path)
     make_folder(path.parent, path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        # mkstemp creates the file 0600; give the output the permissions a plain open() would.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+        # mkstemp creates the file 0600; give the output the mode the file it replaces had,
+        # else the permissions a plain open() would.
+        try:
+            mode = stat.S_IMODE(os.stat(path).st_mode)
+        except FileNotFoundError:
+            umask = os.umask(0)
+            os.umask(umask)
+            mode = 0o666 & ~umask
+        os.chmod(tmp, mode)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
