@@ -172,12 +172,10 @@ def cmd_measure(args: argparse.Namespace) -> int:
 def cmd_fit(args: argparse.Namespace) -> int:
     from ..sizing.export import read_request, write_avatar, write_avatars
 
-    inputs = {"the template itself": Path(args.template),
-              "the targets file": Path(args.targets)}
+    # (The template is guarded by write_avatar itself, for callers of the API too.)
     for flag, out in (("--out", args.out), ("--report", args.report)):
-        for what, path in inputs.items():
-            if out is not None and Path(out).resolve() == path.resolve():
-                raise CrowdError(f"{flag} {out} is {what}; refusing to overwrite it")
+        if out is not None and Path(out).resolve() == Path(args.targets).resolve():
+            raise CrowdError(f"{flag} {out} is the targets file; refusing to overwrite it")
     request = read_request(args.targets, sex=args.sex)
     if args.out_dir:
         if args.out or args.report:

@@ -57,10 +57,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CrowdError
-
-# Every place a scene names (camera, area, lanes) lies within this of the origin (m): a
-# frame or a lane farther out is no scene anyone can see.
-MAX_METRES = 1e4
+from ..exchange.gltf_io import MAX_METRES  # a scene's places lie as near as a body's
 
 SOURCES = ("ansur2", "table2", "template")
 LAYOUTS = ("grid", "random", "paths")
