@@ -270,13 +270,16 @@ def _nearest_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 class _Body:
-    """One chunk of n bodies, coordinate- and point-major: proxy points pts (3, P, n), joints
-    (3, A, n), the body axes up and left (3, n), heights of the points (P, n) and of the
-    joints (A, n) along up, and the levels and ring values found so far."""
+    """One chunk of n bodies, coordinate- and point-major: its rows xs (3, U + A, n), proxy
+    points pts (3, P, n), joints (3, A, n), the body axes up and left (3, n), heights of the
+    points (P, n) and of the joints (A, n) along up, and the levels and ring values found so
+    far."""
 
     def __init__(self, m: Measurer, xs: np.ndarray):
         u = m.vertices.shape[0]
-        self.xs = np.ascontiguousarray(xs[:, :u])
+        # The vertex rows are read where they lie among the joint rows (a copy of them alone
+        # costs as much as a third of the measuring programs).
+        self.xs = np.ascontiguousarray(xs)
         self.flat = self.xs.reshape(3, -1)
         self.pts = m._points(self.xs)
         self.joints = xs[:, u:]
@@ -284,7 +287,6 @@ class _Body:
         up, self.left, _ = body_axes(j)
         self.up = up
         self.height = np.einsum("dpn,dn->pn", self.pts, up)
-        self.vertex_height = np.einsum("dun,dn->un", self.xs, up)
         self.joint_height = np.einsum("dan,dn->an", self.joints, up)
         self.levels: dict[int, np.ndarray] = {}
         self.values: dict[tuple[int, str], np.ndarray] = {}
@@ -719,27 +721,41 @@ class Measurer:
         same = np.abs(step) <= np.finfo(step.dtype).tiny
         # An edge the plane runs along keeps the template's point.
         t = np.where(same, tab["r"][rows].T.astype(step.dtype), da / np.where(same, 1.0, step))
-        missing = (t < 0.0) | (t > 1.0)
         p = pa + np.clip(t, 0.0, 1.0) * (pc - pa)
-        for a, c in tab["spare"]:
-            k, n = np.nonzero(missing)
-            if not k.size:
-                break
-            qa, qc = b.gather(a[rows[n], k], at[n]), b.gather(c[rows[n], k], at[n])
-            nrm = normal[:, n]
-            da = (qa * nrm).sum(axis=0) - off[n]
-            step = da - ((qc * nrm).sum(axis=0) - off[n])
+        k, n = np.nonzero((t < 0.0) | (t > 1.0))                            # slots missed
+        flat = p.reshape(3, -1)
+        spares = tab["spare"]
+        level = 0
+        while k.size and level < len(spares):
+            # Spare edges are tried one level at a time while many slots are missed, and
+            # all the levels left at once when few are (each try costs a dozen array calls).
+            group = spares[level:] if k.size * (len(spares) - level) <= 4 * rows.size else \
+                spares[level:level + 1]
+            level += len(group)
+            ends = [b.gather(np.stack([e[rows[n], k] for e in side]), at[n])
+                    for side in zip(*group, strict=True)]                   # (3, G, M)
+            da = np.einsum("dgm,dm->gm", ends[0], normal[:, n]) - off[n]
+            step = da - (np.einsum("dgm,dm->gm", ends[1], normal[:, n]) - off[n])
             t = da / np.where(step == 0.0, 1.0, step)
-            hit = (t >= 0.0) & (t <= 1.0) & (step != 0.0)
-            k, n = k[hit], n[hit]
-            p[:, k, n] = qa[:, hit] + t[hit] * (qc[:, hit] - qa[:, hit])
-            missing[k, n] = False
-        if missing.any():
-            k = np.arange(missing.shape[0])[:, None]
-            last = np.maximum.accumulate(np.where(~missing, k, -1), axis=0)
+            hit = (t >= 0.0) & (t <= 1.0) & (step != 0.0)                  # (G, M)
+            first = np.argmax(hit, axis=0)
+            got = np.nonzero(hit.any(axis=0))[0]
+            g = first[got]
+            qa, qc = ends[0][:, g, got], ends[1][:, g, got]
+            flat[:, k[got] * rows.size + n[got]] = qa + t[g, got] * (qc - qa)
+            keep = np.ones(k.size, dtype=bool)
+            keep[got] = False
+            k, n = k[keep], n[keep]
+        if k.size:
+            cols = np.unique(n)
+            missing = np.zeros((p.shape[1], cols.size), dtype=bool)
+            missing[k, np.searchsorted(cols, n)] = True
+            slot = np.arange(missing.shape[0])[:, None]
+            last = np.maximum.accumulate(np.where(~missing, slot, -1), axis=0)
             last = np.where(last < 0, last[-1:], last)
-            take = np.where(last < 0, k, last)
-            p = np.take_along_axis(p, np.broadcast_to(take[None], p.shape), axis=1)
+            take = np.where(last < 0, slot, last)
+            p[:, :, cols] = np.take_along_axis(p[:, :, cols], np.broadcast_to(
+                take[None], (3, *take.shape)), axis=1)
         return p, np.ascontiguousarray(tab["hint"][rows].T)
 
     def _value(self, p: np.ndarray, hint: np.ndarray, b: _Body, girth: str, what: str,
@@ -772,16 +788,24 @@ class Measurer:
               k: int) -> np.ndarray:
         tab = self._strip(tuple(int(r) for r in prog.rings))
         n = b.xs.shape[2]
+        # Each body is cut on the ring nearest its target, whose strip its plane crosses; a
+        # ring's place on it is that of the centroid of PLACE_POINTS of its template points
+        # (height, or fraction of the bone: both affine in position).
+        place, far = (np.take(b.xs, tab[e].ravel(), axis=1, mode="clip").reshape(
+            3, *tab[e].shape, n) for e in ("pa", "pc"))
+        far -= place
+        far *= tab["pr"].astype(place.dtype)[..., None]
+        place = (place + far).mean(axis=2)                                  # (3, R, n)
         if prog.along is None:
             target = self._level(prog.at, b)
-            value = b.vertex_height                                            # (U, n)
+            pos = np.einsum("drn,dn->rn", place, b.up)
             plane = (b.up * target, b.up)
         else:
             ja, jb = (b.joints[:, j] for j in prog.along)
             bone = jb - ja
             length2 = (bone * bone).sum(axis=0)
-            # The fraction of the bone at each vertex row: (x - a) . bone / |bone|^2.
-            value = (np.einsum("dun,dn->un", b.xs, bone) - (ja * bone).sum(axis=0)) / length2
+            # The fraction of the bone at each place: (x - a) . bone / |bone|^2.
+            pos = np.einsum("drn,dn->rn", place - ja[:, None], bone) / length2
             if isinstance(prog.at, Level):
                 level = self._level(prog.at, b)
                 ha, hb = (b.joint_height[j] for j in prog.along)
@@ -789,13 +813,6 @@ class Measurer:
             else:
                 target = np.full(n, float(prog.at))
             plane = (ja + target * bone, bone / np.sqrt(length2))
-        # Each body is cut on the ring nearest its target, whose strip its plane crosses; a
-        # ring's place on it is the mean value of PLACE_POINTS of its template points.
-        flat = value.reshape(-1)
-        cols = np.arange(n)
-        r = tab["pr"][..., None]
-        pos = ((1.0 - r) * np.take(flat, tab["pa"][..., None] * n + cols, mode="clip")
-               + r * np.take(flat, tab["pc"][..., None] * n + cols, mode="clip")).mean(axis=1)
         near = np.argmin(np.abs(pos - target), axis=0)                      # (n,)
         last = pos.shape[0] - 1
         key = (id(prog.at), tuple(int(x) for x in prog.rings))
