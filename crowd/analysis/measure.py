@@ -206,6 +206,8 @@ Program = Girth | Band | Curve | Height | Distance | Sum
 NEIGHBOURS = (1, -1, 2, -2, 3, -3, 4, -4)
 # Slots per ring whose template points place it when a body's ring is looked for.
 PLACE_POINTS = 8
+# A cut tries every spare edge left at once for at most this many (slot, edge) pairs.
+SPARE_SLOTS = 8192
 # hull_hints' key of the ring a band's kept hull belongs to, less the band's program index.
 BAND_RING = -1000
 # Joints every body's frame is taken from: up from the feet to the head, left across the hips
@@ -729,8 +731,8 @@ class Measurer:
         while k.size and level < len(spares):
             # Spare edges are tried one level at a time while many slots are missed, and
             # all the levels left at once when few are (each try costs a dozen array calls).
-            group = spares[level:] if k.size * (len(spares) - level) <= 4 * rows.size else \
-                spares[level:level + 1]
+            few = k.size * (len(spares) - level) <= max(4 * rows.size, SPARE_SLOTS)
+            group = spares[level:] if few else spares[level:level + 1]
             level += len(group)
             ends = [b.gather(np.stack([e[rows[n], k] for e in side]), at[n])
                     for side in zip(*group, strict=True)]                   # (3, G, M)

@@ -40,9 +40,9 @@ CROTCH_DEPTH_RANGE = (0.25, 2.0)
 # 0.1 the seat's edges across the depth shrink to 0.09 of their length; 0.15 keeps them longer.
 BELLY_RANGE = (0.15, 10.0)
 ACCURACY_MM = 1.0    # a fit is accepted when every key is this close to its target
-TOL_MM = 0.1         # the solver stops a body when every key is this close: a tenth of
-# ACCURACY_MM (float32 proxies agree with float64 meshes within 0.1 um), which saves most bodies
-# the step from 0.1 to 0.01 mm
+TOL_MM = 0.25        # the solver stops a body when every key is this close: a quarter of
+# ACCURACY_MM, which leaves room for the fresh analysis of the written mesh (within 0.45 mm of the
+# fit's measurement: benchmarks/RESULTS.md) and saves a third of the bodies a third step
 MAX_STEP = 0.4      # largest change of any log multiplier in one step (a factor of 1.5)
 MIN_MM = 1e-3       # measurements are kept at or above this (mm) for their logs
 MAX_ITERATIONS = 40
