@@ -1,9 +1,14 @@
 #version 430
-// Cull pass: one invocation per person. Its bounding sphere (centre: the skeleton root joint
-// as posed, radius: the template's reach from that joint, valid in any pose of rigid bones)
-// is tested against the six frustum planes; the person's indirect draw command gets one
-// instance when any part of the sphere is inside, none otherwise. The sphere's size on screen
-// picks the level of detail (its index range). Twins: crowd/view/culling.py, crowd/view/lod.py.
+// Cull pass, after the pose pass and before the skin pass: one invocation per person. Its
+// bounding sphere (centre: the skeleton root joint as posed, radius: the template's reach from
+// that joint, valid in any pose of rigid bones) is tested against the six frustum planes; the
+// person's indirect draw command gets one instance when any part of the sphere is inside,
+// none otherwise. The sphere's size on screen picks the level of detail (its index range).
+// A kept person takes the next slot of its chunk from the chunk's atomic counter: the skin
+// pass then deforms and skins only the slots handed out (its dispatch grows with them), into
+// the slot's range of the output, which the command's base vertex points at. With u_keep_all
+// every person keeps its own slot, whatever the frustum says (the path that skins everyone).
+// Twins: crowd/view/culling.py, crowd/view/lod.py, crowd.view.culling.compact.
 
 #ifndef LOD_MAX
 #error "LOD_MAX (the most levels of detail) must be defined"
@@ -16,6 +21,11 @@ layout(local_size_x = POSE_GROUP) in;
 // PALETTE_ROWS rows of each joint's affine matrix (crowd.gpu.layout).
 layout(std430, binding = BINDING_PALETTE) readonly buffer Palette { vec4 palette[]; };
 layout(std430, binding = BINDING_COMMANDS) writeonly buffer Commands { DrawCommand commands[]; };
+// Per chunk person slot -> the person (relative to the chunk), in the order slots were taken.
+layout(std430, binding = BINDING_SKIN_LIST) writeonly buffer SkinList { uint skin_list[]; };
+layout(std430, binding = BINDING_SKIN_BATCHES) coherent buffer SkinBatches {
+    SkinBatch batches[];
+};
 
 uniform uint u_count;        // people in this dispatch
 uniform uint u_first;        // index of this dispatch's first person in the whole crowd
@@ -31,6 +41,8 @@ uniform uint u_levels;       // levels of detail in use (1..LOD_MAX)
 uniform uint u_lod_first[LOD_MAX];  // first index of each level
 uniform uint u_lod_count[LOD_MAX];  // index count of each level
 uniform float u_lod_pixels[LOD_MAX];  // below this many pixels of sphere, the next level
+uniform uint u_chunk;        // this dispatch's SkinBatch
+uniform bool u_keep_all;     // every person keeps its own slot (skinned whether seen or not)
 
 void main() {
     uint i = gl_GlobalInvocationID.x;
@@ -48,6 +60,16 @@ void main() {
         level += pixels < u_lod_pixels[k] ? 1u : 0u;
     }
     uint person = u_first + i;
-    commands[i] = DrawCommand(u_lod_count[level], visible ? 1u : 0u, u_lod_first[level],
-                              int(person * u_stride), person);
+    int base = -1;
+    if (u_keep_all) {
+        skin_list[i] = i;
+        base = int((u_first + i) * u_stride);
+    } else if (visible) {
+        uint slot = atomicAdd(batches[u_chunk].kept.x, 1u);
+        skin_list[slot] = i;
+        atomicMax(batches[u_chunk].dispatch.y, slot / uint(SKIN_PEOPLE) + 1u);
+        base = int((u_first + slot) * u_stride);
+    }
+    commands[i] = DrawCommand(u_lod_count[level], visible ? 1u : 0u, u_lod_first[level], base,
+                              person);
 }

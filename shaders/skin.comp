@@ -1,9 +1,11 @@
 #version 430
-// Deform-and-skin pass. x runs over the template's vertices, y over groups of SKIN_PEOPLE
-// people of this dispatch: an invocation reads its vertex's data once and serves that many
-// people (loads, not arithmetic, are what a vertex costs, on llvmpipe most of all). Storage
-// blocks are limited in size, so every per-person buffer is bound as the range of this
-// dispatch's people, and indices here are relative to it.
+// Deform-and-skin pass, after the cull pass. x runs over the template's vertices, y over
+// groups of SKIN_PEOPLE of the slots the cull pass handed out in this chunk (its indirect
+// dispatch): an invocation reads its vertex's data once and serves that many people (loads,
+// not arithmetic, are what a vertex costs, on llvmpipe most of all). A slot's person comes
+// from the skin list; its output goes to the slot's range. Storage blocks are limited in size,
+// so every per-person buffer is bound as the range of this dispatch's people, and indices
+// here are relative to it.
 
 #ifndef SKIN_PEOPLE
 #error "SKIN_PEOPLE (people per invocation) must be defined"
@@ -32,15 +34,21 @@ layout(std430, binding = BINDING_BASIS_TERMS) readonly buffer BasisTerms {
 layout(std430, binding = BINDING_COEFFICIENTS) readonly buffer Coefficients { float coef[]; };
 #endif
 
+layout(std430, binding = BINDING_SKIN_LIST) readonly buffer SkinList { uint skin_list[]; };
+layout(std430, binding = BINDING_SKIN_BATCHES) readonly buffer SkinBatches {
+    SkinBatch batches[];
+};
+
 uniform uint u_vertices;    // V
-uniform uint u_stride;      // output entries per person (V rounded up for range alignment)
+uniform uint u_stride;      // output entries per slot (V rounded up for range alignment)
 uniform uint u_joints;      // J
-uniform uint u_count;       // people in this dispatch
+uniform uint u_chunk;       // this dispatch's SkinBatch
 
 void main() {
     uint v = gl_GlobalInvocationID.x;
     uint first = gl_GlobalInvocationID.y * uint(SKIN_PEOPLE);
-    if (v >= u_vertices || first >= u_count) return;
+    uint count = batches[u_chunk].kept.x;   // slots handed out
+    if (v >= u_vertices || first >= count) return;
     Vertex vx = vertices[v];
     vec3 rest[SKIN_PEOPLE];
 #ifdef USE_DEFORM
@@ -53,10 +61,10 @@ void main() {
         ta[k] = bv.tangent_a.xyz;
         tb[k] = bv.tangent_b.xyz;
     }
-    // Past the dispatch's last person the rows are the last person's (never written out).
+    // Past the last slot the rows are the last slot's person's (never written out).
     uint row[SKIN_PEOPLE];
     for (int k = 0; k < SKIN_PEOPLE; ++k) {
-        row[k] = min(first + uint(k), u_count - 1u) * uint(COEF_STRIDE);
+        row[k] = skin_list[min(first + uint(k), count - 1u)] * uint(COEF_STRIDE);
     }
     for (uint t = bv.terms.x; t < bv.terms.x + bv.terms.y; ++t) {
         vec4 d = basis_terms[t].disp;
@@ -76,8 +84,9 @@ void main() {
     uvec4 j = uint(PALETTE_ROWS) * vx.joints;
     vec4 w = vx.weights;
     for (int k = 0; k < SKIN_PEOPLE; ++k) {
-        uint person = first + uint(k);
-        if (person >= u_count) break;
+        uint slot = first + uint(k);
+        if (slot >= count) break;
+        uint person = skin_list[slot];
         // Linear blend skinning with the blended affine rows r0, r1, r2. Normals through the
         // cofactor of the blended 3x3 (right for scaled blends too). Twin:
         // crowd/motion/skinning.py linear_blend_skin.
@@ -101,7 +110,7 @@ void main() {
         vec3 n = vec3(dot(cross(r1.xyz, r2.xyz), nb), dot(cross(r2.xyz, r0.xyz), nb),
                       dot(cross(r0.xyz, r1.xyz), nb));
 #endif
-        uint o = person * u_stride + v;
+        uint o = slot * u_stride + v;
         out_positions[o] = vec4(p, 1.0);
         out_normals[o] = vec4(normalize(n), 0.0);
     }

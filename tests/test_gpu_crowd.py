@@ -12,7 +12,7 @@ import pytest
 from conftest import MODELS, MODELS_MISSING
 from crowd.exchange import gltf_io
 from crowd.gpu import layout
-from crowd.gpu.passes import CrowdGPU, render_frame
+from crowd.gpu.passes import SKIN_PEOPLE, CrowdGPU, render_frame
 from crowd.motion.pose import Crowd, bake_clips, bake_error, crowd_palette, sample_baked
 from crowd.motion.skinning import linear_blend_skin
 from helpers import cylinder_chain
@@ -174,11 +174,11 @@ def test_culling_never_drops_a_visible_person():
     cam = Camera(look_at(np.array([1.0, 2.0, 9.0]), np.array([0.3, 0.5, 0.0])),
                  perspective(np.radians(35), 1.5, 0.5, 30.0), 300, 200)
     gpu.pose(0.6)
-    gpu.skin()
+    gpu.skin()                  # no cull since the pose: everyone, to test the verdicts on
+    p = gpu.positions()
     gpu.cull(cam)
     kept = gpu.visible()
     planes = culling.frustum_planes(cam.view_proj)
-    p = gpu.positions()
     inside = np.all(p @ planes[:, :3].T + planes[:, 3] >= 0, axis=-1).any(axis=1)
     assert inside.any() and not inside.all()
     assert np.all(kept[inside]), "a person in view was culled"
@@ -186,6 +186,57 @@ def test_culling_never_drops_a_visible_person():
     pal = crowd_palette(tpl, baked, crowd, 0.6)
     twin = culling.visible(pal, gpu.root_joint, gpu.root_bind, gpu.radius, planes)
     np.testing.assert_array_equal(kept, twin)
+
+
+@pytest.mark.parametrize("block", [None, 64 * 1024], ids=["one chunk", "chunks"])
+def test_the_skin_pass_skins_the_people_in_view_once_each(block):
+    """Cull before skin: the skin list of each chunk holds every person the cull pass kept,
+    once (the numpy twin's verdicts), their slots are the chunk's first ones, and the output
+    in each slot is that person's numpy skinning; people out of view are not skinned. With
+    `compact` off everyone is skinned and the draw still culls."""
+    from crowd.view import culling
+    from crowd.view.camera import Camera, look_at, perspective
+
+    tpl = cylinder_chain(lengths=(0.4, 0.4, 0.4))
+    baked = bake_clips(tpl)
+    crowd = random_crowd(300, 1, np.random.default_rng(14), spread=12.0)
+    gpu = CrowdGPU(tpl, baked, max_block_bytes=block)
+    gpu.set_crowd(crowd)
+    cam = Camera(look_at(np.array([1.0, 2.0, 9.0]), np.array([0.3, 0.5, 0.0])),
+                 perspective(np.radians(35), 1.5, 0.5, 30.0), 300, 200)
+    gpu.pose(0.6)
+    gpu.cull(cam)
+    gpu.skin()
+    pal = crowd_palette(tpl, baked, crowd, 0.6)
+    seen = culling.visible(pal, gpu.root_joint, gpu.root_bind, gpu.radius,
+                           culling.frustum_planes(cam.view_proj))
+    assert 0 < seen.sum() < 300 - 50
+    np.testing.assert_array_equal(gpu.visible(), seen)
+    np.testing.assert_array_equal(gpu.skinned(), seen)
+    chunks = gpu.chunks()
+    assert (len(chunks) > 1) == (block is not None)
+    batches = np.frombuffer(gpu.batches.read(), layout.SKIN_BATCH.dtype)
+    order = np.frombuffer(gpu.skin_list.read(), np.uint32)
+    slot = gpu.commands_array()["base_vertex"] // gpu.stride
+    for c, chunk in enumerate(chunks):
+        mine = np.arange(chunk.start, chunk.start + chunk.count)
+        kept = int(batches["kept"][c, 0])
+        assert kept == seen[mine].sum()
+        assert batches["dispatch"][c, 1] == -(-kept // SKIN_PEOPLE)
+        listed = chunk.start + order[chunk.start:chunk.start + kept]
+        np.testing.assert_array_equal(np.sort(listed), mine[seen[mine]])
+        np.testing.assert_array_equal(slot[listed], chunk.start + np.arange(kept))
+    ref, _ = linear_blend_skin(tpl.positions, tpl.normals, tpl.joints, tpl.weights, pal)
+    p = gpu.positions()
+    assert np.isnan(p[~seen]).all()
+    assert np.linalg.norm(p[seen] - ref[seen], axis=-1).max() < 1e-4
+    gpu.compact = False
+    gpu.pose(0.6)
+    gpu.cull(cam)
+    gpu.skin()
+    np.testing.assert_array_equal(gpu.visible(), seen)
+    assert gpu.skinned().all()
+    assert np.linalg.norm(gpu.positions() - ref, axis=-1).max() < 1e-4
 
 
 def test_reach_radius_holds_every_pose():

@@ -1,7 +1,8 @@
 """`crowd bench`: the crowd's GPU passes timed side by side with the CPU references.
 
-Per crowd size N: the time of each pass, the wall time of a whole frame (pose, skin, cull,
-draw, finish), the skin pass's vertex throughput, and in the same run the
+Per crowd size N: the time of each pass, the wall time of a whole frame (pose, cull, skin,
+draw, finish), the people the cull pass kept for skinning, the skin pass's vertex throughput
+(over the vertices it skinned), and in the same run the
 numpy reference skinning and a dense SMPL-style LBS in PyTorch (every vertex blends all J
 joint matrices through a dense (V, J) weight matrix, the formulation of smplx's `lbs`;
 optional — torch need not be installed) on the same template, plus the largest distance
@@ -31,6 +32,7 @@ TORCH_RUNS = 5        # timed torch runs; the best counts
 @dataclass
 class Run:
     instances: int
+    skinned: int
     frame_ms: float
     pose_ms: float
     skin_ms: float
@@ -130,8 +132,8 @@ def run_bench(template: Template, sizes: list[int], size: tuple[int, int] = (640
                      *size)
         fbo, _ = frame_targets(ctx, *size)
 
-        passes = {"pose": gpu.pose, "skin": lambda t, gpu=gpu: gpu.skin(),
-                  "cull": lambda t, gpu=gpu, cam=cam: gpu.cull(cam),
+        passes = {"pose": gpu.pose, "cull": lambda t, gpu=gpu, cam=cam: gpu.cull(cam),
+                  "skin": lambda t, gpu=gpu: gpu.skin(),
                   "draw": lambda t, gpu=gpu, cam=cam, fbo=fbo: draw_people([gpu], cam, fbo)}
         totals = {k: 0.0 for k in passes}
         queries = {k: ctx.query(time=True) for k in passes}
@@ -167,20 +169,25 @@ def run_bench(template: Template, sizes: list[int], size: tuple[int, int] = (640
         else:
             rest, rest_n = template.positions, template.normals
         ref, _ = linear_blend_skin(rest, rest_n, template.joints, template.weights, pal[:m])
-        err = float(np.linalg.norm(gpu.positions(0, m) - ref, axis=-1).max())
+        skinned = gpu.skinned()
+        # Only the people in view were skinned; the check compares those of the first m.
+        err = float(np.nanmax(np.linalg.norm(gpu.positions(0, m) - ref, axis=-1),
+                              initial=0.0))
         cpu_pal = pal[:min(n, CPU_PEOPLE)]
         skin_ms = totals["skin"] / frames
-        run = Run(instances=n, frame_ms=frame_total / frames * 1000,
+        kept = int(skinned.sum())
+        run = Run(instances=n, skinned=kept, frame_ms=frame_total / frames * 1000,
                   pose_ms=totals["pose"] / frames, skin_ms=skin_ms,
                   cull_ms=totals["cull"] / frames, draw_ms=totals["draw"] / frames,
-                  skin_verts_per_s=n * template.num_vertices / (skin_ms / 1000),
+                  skin_verts_per_s=kept * template.num_vertices / (skin_ms / 1000),
                   numpy_verts_per_s=numpy_throughput(template, cpu_pal),
                   torch_lbs_verts_per_s=torch_throughput(template, cpu_pal),
                   max_abs_err_m=err)
         runs.append(run)
         gpu.release()
-        log(f"N={n}: frame {run.frame_ms:.1f} ms (pose {run.pose_ms:.2f}, skin "
-            f"{run.skin_ms:.2f}, cull {run.cull_ms:.2f}, draw {run.draw_ms:.2f} ms), skin "
+        log(f"N={n}: {kept} in view and skinned; frame {run.frame_ms:.1f} ms (pose "
+            f"{run.pose_ms:.2f}, cull {run.cull_ms:.2f}, skin {run.skin_ms:.2f}, draw "
+            f"{run.draw_ms:.2f} ms), skin "
             f"{run.skin_verts_per_s / 1e6:.1f} M verts/s, numpy "
             f"{run.numpy_verts_per_s / 1e6:.2f}, torch "
             + (f"{run.torch_lbs_verts_per_s / 1e6:.2f}" if run.torch_lbs_verts_per_s

@@ -167,8 +167,18 @@ DRAW_COMMAND = Struct("DrawCommand", [
     ("count", "uint", "indices of the person's level of detail"),
     ("instance_count", "uint", "1 when visible, else 0"),
     ("first_index", "uint", "the level's first index"),
-    ("base_vertex", "int", "the person's first vertex in the skin pass's output"),
+    ("base_vertex", "int", "the person's first vertex in the skin pass's output (its slot "
+                           "times the stride), -1 when it is not skinned"),
     ("base_instance", "uint", "the person (its Instance record)"),
+])
+
+# One per chunk of people: the cull pass counts the people it keeps for the skin pass (their
+# slots, in the order the atomic counter hands them out) and sizes the skin pass's indirect
+# dispatch, which reads the first three words.
+SKIN_BATCH = Struct("SkinBatch", [
+    ("dispatch", "uvec4", "x, y, z: the skin pass's work groups (glDispatchComputeIndirect): "
+                          "x the template's vertices, y the kept people in groups, z 1; w 0"),
+    ("kept", "uvec4", "x: people of the chunk kept for skinning, yzw: 0"),
 ])
 
 # Work-group sizes (local_size_x) of the compute passes, which the dispatches divide by.
@@ -180,7 +190,7 @@ SKIN_GROUP = 64   # skin.comp and deform_basis.comp: one invocation per template
 PALETTE_ROWS = 3
 
 STRUCTS = (VERTEX, INSTANCE, NODE_TRS, CLIP_INFO, DEFORM_VERTEX, DEFORM_BONE, BASIS_VERTEX,
-           BASIS_TERM, DRAW_COMMAND)
+           BASIS_TERM, DRAW_COMMAND, SKIN_BATCH)
 
 BINDINGS = {
     "VERTICES": 0,
@@ -202,6 +212,8 @@ BINDINGS = {
     "BASIS_VERTICES": 16,
     "BASIS_TERMS": 17,
     "BASIS_OUT": 18,
+    "SKIN_LIST": 19,
+    "SKIN_BATCHES": 20,
 }
 
 

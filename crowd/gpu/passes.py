@@ -1,4 +1,5 @@
-"""The per-frame GPU passes for a crowd of one template: pose (palettes), then skin.
+"""The per-frame GPU passes for a crowd of one template: pose (palettes), cull (visibility,
+level of detail and a compacted list of the people kept), skin (only those), draw.
 
 Template data (vertices, baked clips, nodes, inverse binds and, for sized bodies, the sparse
 deformation basis that `template_basis` builds once) is uploaded once; per-person data
@@ -47,8 +48,14 @@ class Chunk:
 class CrowdGPU:
     """Buffers and passes for N people of one template.
 
-    After `set_crowd`, each frame is `pose(time)` then `skin()`; `positions()` and
-    `normals()` read the skinned output back as (N, V, 3) float32 (tests, screenshots).
+    After `set_crowd`, each frame is `pose(time)`, `cull(camera)`, `skin()` and `draw(camera)`:
+    the cull pass keeps the people in view, each in the next slot of its chunk, and the skin
+    pass deforms and skins only those, by an indirect dispatch the cull pass sized (the CPU
+    reads nothing back). `compact = False` skins everyone, seen or not (the path before
+    culling moved ahead of skinning, kept as the benchmarks' baseline); `skin()` with no cull
+    since the last pose keeps everyone too. `positions()` and `normals()` read the skinned
+    output back per person as (N, V, 3) float32 (tests, screenshots), NaN for people not
+    skinned.
     """
 
     def __init__(self, template: Template, baked: BakedClips,
@@ -77,13 +84,16 @@ class CrowdGPU:
             skin_defines.update(USE_DEFORM=1, COEF_STRIDE=self.coef_stride)
         self.pose_prog = shaders.compute(self.ctx, "pose.comp", defines)
         self.skin_prog = shaders.compute(self.ctx, "skin.comp", skin_defines)
-        self.cull_prog = shaders.compute(self.ctx, "cull.comp", {"LOD_MAX": LOD_MAX})
+        self.cull_prog = shaders.compute(self.ctx, "cull.comp", {"LOD_MAX": LOD_MAX,
+                                                                 "SKIN_PEOPLE": SKIN_PEOPLE})
         self.draw_prog = shaders.program(self.ctx, "crowd.vert", "mesh.frag")
         self.root_joint = culling.root_joint(template)
         self.root_bind = culling.bind_joint_positions(template)[self.root_joint]
         self.radius = culling.reach_radius(template)
         self.levels = lod.build_levels(template)
         self.use_lod = True
+        self.compact = True
+        self._culled = False
         self.indices = self.ctx.buffer(self.levels.indices.tobytes())
         self.vertex_colors = self.ctx.buffer(reserve=layout.VEC4_BYTES * self.num_vertices)
         self.vertex_colors.clear()
@@ -137,6 +147,7 @@ class CrowdGPU:
                 "OUT_POSITIONS": layout.VEC4_BYTES * self.stride,
                 "OUT_NORMALS": layout.VEC4_BYTES * self.stride,
                 "COMMANDS": layout.DRAW_COMMAND.dtype.itemsize,
+                "SKIN_LIST": layout.FLOAT_BYTES,
                 **({"COEFFICIENTS": layout.FLOAT_BYTES * self.coef_stride,
                     "BODY_NODES": layout.VEC4_BYTES * self.num_nodes,
                     "BODY_INVERSE_BIND": layout.MAT4_BYTES * self.num_joints}
@@ -188,10 +199,15 @@ class CrowdGPU:
         self.out_positions = self.ctx.buffer(reserve=max(per["OUT_POSITIONS"] * n, 16))
         self.out_normals = self.ctx.buffer(reserve=max(per["OUT_NORMALS"] * n, 16))
         self.commands = self.ctx.buffer(reserve=max(per["COMMANDS"] * n, 16))
-        for buf in (self.palette, self.out_positions, self.out_normals, self.commands):
+        self.skin_list = self.ctx.buffer(reserve=max(per["SKIN_LIST"] * n, 16))
+        self.batches = self.ctx.buffer(reserve=layout.SKIN_BATCH.dtype.itemsize
+                                       * max(len(self.chunks()), 1))
+        for buf in (self.palette, self.out_positions, self.out_normals, self.commands,
+                    self.skin_list, self.batches):
             buf.clear()
+        self._culled = False
         self._people = [self.instances, self.palette, self.out_positions, self.out_normals,
-                        self.commands]
+                        self.commands, self.skin_list, self.batches]
         self._bodies = {}
         if self.model is not None:
             coef = np.zeros((n, self.coef_stride), np.float32)
@@ -220,7 +236,7 @@ class CrowdGPU:
         per = self._per_person_bytes()
         bufs = {"INSTANCES": self.instances, "PALETTE": self.palette,
                 "OUT_POSITIONS": self.out_positions, "OUT_NORMALS": self.out_normals,
-                "COMMANDS": self.commands, **self._bodies}
+                "COMMANDS": self.commands, "SKIN_LIST": self.skin_list, **self._bodies}
         for name in names:
             bufs[name].bind_to_storage_buffer(layout.BINDINGS[name], offset=chunk.start *
                                               per[name], size=chunk.count * per[name])
@@ -237,9 +253,13 @@ class CrowdGPU:
             prog["u_count"].value = chunk.count
             prog.run(group_x=-(-chunk.count // layout.POSE_GROUP))
         self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT)
+        self._culled = False
 
     def skin(self) -> None:
-        """Skin pass: every person's vertices and normals into the output buffers."""
+        """Skin pass: the vertices and normals of the people the last cull pass kept (everyone,
+        when none ran since the last pose) into their slots of the output buffers."""
+        if not self._culled:
+            self.cull(None)
         self._bind_static("VERTICES")
         prog = self.skin_prog
         deform = ()
@@ -249,27 +269,47 @@ class CrowdGPU:
         prog["u_vertices"].value = self.num_vertices
         prog["u_stride"].value = self.stride
         prog["u_joints"].value = self.num_joints
-        groups_x = -(-self.num_vertices // layout.SKIN_GROUP)
-        for chunk in self.chunks():
-            self._bind_chunk(chunk, "PALETTE", "OUT_POSITIONS", "OUT_NORMALS", *deform)
-            prog["u_count"].value = chunk.count
-            prog.run(group_x=groups_x, group_y=-(-chunk.count // SKIN_PEOPLE))
+        self.batches.bind_to_storage_buffer(layout.BINDINGS["SKIN_BATCHES"])
+        size = layout.SKIN_BATCH.dtype.itemsize
+        for c, chunk in enumerate(self.chunks()):
+            self._bind_chunk(chunk, "PALETTE", "OUT_POSITIONS", "OUT_NORMALS", "SKIN_LIST",
+                             *deform)
+            prog["u_chunk"].value = c
+            prog.run_indirect(self.batches, offset=c * size)
         self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT
                                 | moderngl.VERTEX_ATTRIB_ARRAY_BARRIER_BIT)
 
-    def cull(self, camera: Camera) -> None:
+    def cull(self, camera: Camera | None) -> None:
         """Cull pass: one indirect draw command per person, with no instance when its
-        bounding sphere is outside the camera's frustum."""
+        bounding sphere is outside the camera's frustum, and the people kept for the skin
+        pass (those in view; everyone with `compact` off or no camera, level 0 then)."""
         prog = self.cull_prog
-        planes = culling.frustum_planes(camera.view_proj).astype(np.float32)
+        keep_all = camera is None or not self.compact
+        chunks = self.chunks()
+        batch = layout.SKIN_BATCH.zeros(max(len(chunks), 1))
+        batch["dispatch"][:, 0] = -(-self.num_vertices // layout.SKIN_GROUP)
+        batch["dispatch"][:, 2] = 1
+        if keep_all:
+            counts = np.array([c.count for c in chunks], dtype=np.uint32)
+            batch["dispatch"][:len(chunks), 1] = -(-counts // SKIN_PEOPLE)
+            batch["kept"][:len(chunks), 0] = counts
+        self.batches.write(batch.tobytes())
+        self.batches.bind_to_storage_buffer(layout.BINDINGS["SKIN_BATCHES"])
+        prog["u_keep_all"].value = keep_all
+        if camera is None:   # no frustum: every plane passes everything, at level 0
+            planes = np.tile(np.float32([0.0, 0.0, 0.0, 1.0]), (6, 1))
+            eye, ppr = (0.0, 0.0, 0.0), 1e30
+        else:
+            planes = culling.frustum_planes(camera.view_proj).astype(np.float32)
+            eye, ppr = tuple(float(x) for x in camera.eye), pixels_per_radian(camera)
         prog["u_planes"].write(planes.tobytes())
         prog["u_joints"].value = self.num_joints
         prog["u_root_joint"].value = self.root_joint
         prog["u_root_bind"].value = tuple(float(x) for x in self.root_bind)
         prog["u_radius"].value = self.radius
         prog["u_stride"].value = self.stride
-        prog["u_eye"].value = tuple(float(x) for x in camera.eye)
-        prog["u_pixels_per_radian"].value = pixels_per_radian(camera)
+        prog["u_eye"].value = eye
+        prog["u_pixels_per_radian"].value = ppr
         levels = len(self.levels.count) if self.use_lod else 1
         pad = LOD_MAX - len(self.levels.count)
         prog["u_levels"].value = levels
@@ -277,13 +317,15 @@ class CrowdGPU:
         prog["u_lod_count"].value = tuple(int(x) for x in self.levels.count) + (0,) * pad
         prog["u_lod_pixels"].value = tuple(lod.LOD_PIXELS) + (0.0,) * (LOD_MAX
                                                                        - len(lod.LOD_PIXELS))
-        for chunk in self.chunks():
-            self._bind_chunk(chunk, "PALETTE", "COMMANDS")
+        for c, chunk in enumerate(chunks):
+            self._bind_chunk(chunk, "PALETTE", "COMMANDS", "SKIN_LIST")
             prog["u_count"].value = chunk.count
             prog["u_first"].value = chunk.start
+            prog["u_chunk"].value = c
             prog.run(group_x=-(-chunk.count // layout.POSE_GROUP))
         self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT
                                 | moderngl.COMMAND_BARRIER_BIT)
+        self._culled = True
 
     def set_vertex_colors(self, colors: np.ndarray | None) -> None:
         """Colour every person per template vertex ((V, 3) linear RGB), or None for each
@@ -317,14 +359,22 @@ class CrowdGPU:
 
     def _read(self, buf: moderngl.Buffer, first: int, count: int | None) -> np.ndarray:
         count = self.count - first if count is None else count
+        base = self.commands_array()["base_vertex"][first:first + count]
+        out = np.full((count, self.num_vertices, 3), np.nan, np.float32)
         per = layout.VEC4_BYTES * self.stride
-        raw = buf.read(size=count * per, offset=first * per)
-        a = np.frombuffer(raw, np.float32).reshape(count, self.stride, 4)
-        return a[:, :self.num_vertices, :3].copy()
+        for i in np.nonzero(base >= 0)[0]:
+            raw = buf.read(size=per, offset=int(base[i]) * layout.VEC4_BYTES)
+            out[i] = np.frombuffer(raw, np.float32).reshape(self.stride, 4)[
+                :self.num_vertices, :3]
+        return out
+
+    def skinned(self) -> np.ndarray:
+        """(N,) bool: the people the last skin pass skinned (their slot's output)."""
+        return self.commands_array()["base_vertex"] >= 0
 
     def positions(self, first: int = 0, count: int | None = None) -> np.ndarray:
         """(n, V, 3) float32 skinned positions of people [first, first + count) (default all)
-        from the last skin pass."""
+        from the last skin pass, NaN for people it did not skin."""
         return self._read(self.out_positions, first, count)
 
     def normals(self, first: int = 0, count: int | None = None) -> np.ndarray:
@@ -526,14 +576,14 @@ def pipelines_for(groups, ctx: moderngl.Context | None = None) -> list[CrowdGPU]
 
 def draw_frame(pipelines: list[CrowdGPU], time: float, camera: Camera,
                fbo: moderngl.Framebuffer, floor: bool = True) -> None:
-    """Pose, skin and cull every pipeline, then draw the floor and them all into `fbo` (an
+    """Pose, cull and skin every pipeline, then draw the floor and them all into `fbo` (an
     offscreen target or a window's screen)."""
     if not pipelines:
         raise ValueError("draw_frame needs at least one pipeline")
     for p in pipelines:
         p.pose(time)
-        p.skin()
         p.cull(camera)
+        p.skin()
     draw_people(pipelines, camera, fbo, floor)
 
 
