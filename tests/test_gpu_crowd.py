@@ -236,6 +236,10 @@ def test_the_skin_pass_skins_the_people_in_view_once_each(block):
     gpu.skin()
     np.testing.assert_array_equal(gpu.visible(), seen)
     assert gpu.skinned().all()
+    batches = np.frombuffer(gpu.batches.read(), layout.SKIN_BATCH.dtype)
+    counts = np.array([c.count for c in chunks])
+    np.testing.assert_array_equal(batches["dispatch"][:len(chunks), 1],
+                                  -(-counts // SKIN_PEOPLE))
     assert np.linalg.norm(gpu.positions() - ref, axis=-1).max() < 1e-4
 
 

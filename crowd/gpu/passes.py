@@ -290,7 +290,7 @@ class CrowdGPU:
         batch["dispatch"][:, 0] = -(-self.num_vertices // layout.SKIN_GROUP)
         batch["dispatch"][:, 2] = 1
         if keep_all:
-            counts = np.array([c.count for c in chunks], dtype=np.uint32)
+            counts = np.array([c.count for c in chunks], dtype=np.int64)
             batch["dispatch"][:len(chunks), 1] = -(-counts // SKIN_PEOPLE)
             batch["kept"][:len(chunks), 0] = counts
         self.batches.write(batch.tobytes())
