@@ -1,8 +1,9 @@
 #version 430
 // Draws people from the skin pass's output: positions and normals arrive as vertex
-// attributes (each person's draw command offsets them by base_vertex), the colour as a
-// per-instance attribute from the instance buffer (base_instance = person), or per vertex of
-// the template when u_vertex_colors is set (segments made visible).
+// attributes (each person's draw command offsets them by base_vertex, their slot at their
+// level of detail), the colour as a per-instance attribute from the instance buffer
+// (base_instance = person), or per vertex of the template when u_vertex_colors is set
+// (segments made visible; the position's w is the template vertex, at any level).
 
 #include "generated/layout.glsl"
 
@@ -12,7 +13,6 @@ layout(std430, binding = BINDING_VERTEX_COLORS) readonly buffer VertexColors {
 
 uniform mat4 u_view_proj;
 uniform bool u_vertex_colors;
-uniform uint u_stride;   // vertices per person in the skinned output
 
 in vec4 a_position;
 in vec4 a_normal;
@@ -25,7 +25,6 @@ out vec3 v_color;
 void main() {
     v_world = a_position.xyz;
     v_normal = a_normal.xyz;
-    // gl_VertexID includes the draw's base_vertex (person * u_stride).
-    v_color = u_vertex_colors ? vertex_colors[uint(gl_VertexID) % u_stride].rgb : a_color.rgb;
+    v_color = u_vertex_colors ? vertex_colors[uint(a_position.w)].rgb : a_color.rgb;
     gl_Position = u_view_proj * vec4(a_position.xyz, 1.0);
 }

@@ -33,7 +33,6 @@ uniform uint u_joints;       // J
 uniform uint u_root_joint;   // skin joint whose posed position centres the sphere
 uniform vec3 u_root_bind;    // that joint's bind-pose position
 uniform float u_radius;      // sphere radius (m)
-uniform uint u_stride;       // vertices per person in the skinned output
 uniform vec4 u_planes[6];    // inward normals (xyz) and offsets (w): inside when dot >= 0
 uniform vec3 u_eye;          // camera position
 uniform float u_pixels_per_radian;  // picture height / 2 / tan(fov_y / 2)
@@ -41,7 +40,10 @@ uniform uint u_levels;       // levels of detail in use (1..LOD_MAX)
 uniform uint u_lod_first[LOD_MAX];  // first index of each level
 uniform uint u_lod_count[LOD_MAX];  // index count of each level
 uniform float u_lod_pixels[LOD_MAX];  // below this many pixels of sphere, the next level
-uniform uint u_chunk;        // this dispatch's SkinBatch
+uniform uint u_chunk;        // this dispatch's chunk: its SkinBatch records are LOD_MAX from
+                             // u_chunk * LOD_MAX, one per level
+uniform uint u_lod_stride[LOD_MAX];   // output entries per slot at each level
+uniform uint u_output_base[LOD_MAX];  // first output entry of this chunk's slots per level
 uniform bool u_keep_all;     // every person keeps its own slot (skinned whether seen or not)
 
 void main() {
@@ -62,13 +64,15 @@ void main() {
     uint person = u_first + i;
     int base = -1;
     if (u_keep_all) {
+        level = 0u;
         skin_list[i] = i;
-        base = int((u_first + i) * u_stride);
+        base = int(u_output_base[0] + i * u_lod_stride[0]);
     } else if (visible) {
-        uint slot = atomicAdd(batches[u_chunk].kept.x, 1u);
-        skin_list[slot] = i;
-        atomicMax(batches[u_chunk].dispatch.y, slot / uint(SKIN_PEOPLE) + 1u);
-        base = int((u_first + slot) * u_stride);
+        uint b = u_chunk * uint(LOD_MAX) + level;
+        uint slot = atomicAdd(batches[b].kept.x, 1u);
+        skin_list[level * u_count + slot] = i;
+        atomicMax(batches[b].dispatch.y, slot / uint(SKIN_PEOPLE) + 1u);
+        base = int(u_output_base[level] + slot * u_lod_stride[level]);
     }
     commands[i] = DrawCommand(u_lod_count[level], visible ? 1u : 0u, u_lod_first[level], base,
                               person);

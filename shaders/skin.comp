@@ -42,7 +42,8 @@ layout(std430, binding = BINDING_SKIN_BATCHES) readonly buffer SkinBatches {
 uniform uint u_vertices;    // V
 uniform uint u_stride;      // output entries per slot (V rounded up for range alignment)
 uniform uint u_joints;      // J
-uniform uint u_chunk;       // this dispatch's SkinBatch
+uniform uint u_chunk;       // this dispatch's SkinBatch (its chunk and level)
+uniform uint u_list_base;   // the level's first entry in the chunk's skin list
 
 void main() {
     uint v = gl_GlobalInvocationID.x;
@@ -64,7 +65,8 @@ void main() {
     // Past the last slot the rows are the last slot's person's (never written out).
     uint row[SKIN_PEOPLE];
     for (int k = 0; k < SKIN_PEOPLE; ++k) {
-        row[k] = skin_list[min(first + uint(k), count - 1u)] * uint(COEF_STRIDE);
+        row[k] = skin_list[u_list_base + min(first + uint(k), count - 1u)]
+               * uint(COEF_STRIDE);
     }
     for (uint t = bv.terms.x; t < bv.terms.x + bv.terms.y; ++t) {
         vec4 d = basis_terms[t].disp;
@@ -86,7 +88,7 @@ void main() {
     for (int k = 0; k < SKIN_PEOPLE; ++k) {
         uint slot = first + uint(k);
         if (slot >= count) break;
-        uint person = skin_list[slot];
+        uint person = skin_list[u_list_base + slot];
         // Linear blend skinning with the blended affine rows r0, r1, r2. Normals through the
         // cofactor of the blended 3x3 (right for scaled blends too). Twin:
         // crowd/motion/skinning.py linear_blend_skin.
@@ -111,7 +113,7 @@ void main() {
                       dot(cross(r0.xyz, r1.xyz), nb));
 #endif
         uint o = slot * u_stride + v;
-        out_positions[o] = vec4(p, 1.0);
+        out_positions[o] = vec4(p, vx.position.w);   // w: the template vertex
         out_normals[o] = vec4(normalize(n), 0.0);
     }
 }

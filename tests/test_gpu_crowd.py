@@ -12,7 +12,7 @@ import pytest
 from conftest import MODELS, MODELS_MISSING
 from crowd.exchange import gltf_io
 from crowd.gpu import layout
-from crowd.gpu.passes import SKIN_PEOPLE, CrowdGPU, render_frame
+from crowd.gpu.passes import LOD_MAX, SKIN_PEOPLE, CrowdGPU, render_frame
 from crowd.motion.pose import Crowd, bake_clips, bake_error, crowd_palette, sample_baked
 from crowd.motion.skinning import linear_blend_skin
 from helpers import cylinder_chain
@@ -215,30 +215,39 @@ def test_the_skin_pass_skins_the_people_in_view_once_each(block):
     np.testing.assert_array_equal(gpu.skinned(), seen)
     chunks = gpu.chunks()
     assert (len(chunks) > 1) == (block is not None)
-    batches = np.frombuffer(gpu.batches.read(), layout.SKIN_BATCH.dtype)
+    batches = np.frombuffer(gpu.batches.read(), layout.SKIN_BATCH.dtype).reshape(-1, LOD_MAX)
     order = np.frombuffer(gpu.skin_list.read(), np.uint32)
-    slot = gpu.commands_array()["base_vertex"] // gpu.stride
+    cmd = gpu.commands_array()
+    level = gpu.level_of(cmd)
+    levels = len(gpu.strides)
     for c, chunk in enumerate(chunks):
         mine = np.arange(chunk.start, chunk.start + chunk.count)
-        kept = int(batches["kept"][c, 0])
-        assert kept == seen[mine].sum()
-        assert batches["dispatch"][c, 1] == -(-kept // SKIN_PEOPLE)
-        listed = chunk.start + order[chunk.start:chunk.start + kept]
-        np.testing.assert_array_equal(np.sort(listed), mine[seen[mine]])
-        np.testing.assert_array_equal(slot[listed], chunk.start + np.arange(kept))
+        for k in range(levels):
+            here = mine[seen[mine] & (level[mine] == k)]
+            kept = int(batches["kept"][c, k, 0])
+            assert kept == here.size
+            assert batches["dispatch"][c, k, 1] == -(-kept // SKIN_PEOPLE)
+            start = chunk.start * levels + k * chunk.count
+            listed = chunk.start + order[start:start + kept]
+            np.testing.assert_array_equal(np.sort(listed), here)
+            slot = (cmd["base_vertex"][listed] - gpu._output_base(chunk, k)) // gpu.strides[k]
+            np.testing.assert_array_equal(slot, np.arange(kept))
     ref, _ = linear_blend_skin(tpl.positions, tpl.normals, tpl.joints, tpl.weights, pal)
     p = gpu.positions()
     assert np.isnan(p[~seen]).all()
-    assert np.linalg.norm(p[seen] - ref[seen], axis=-1).max() < 1e-4
+    for i in np.nonzero(seen)[0]:   # each at its level's vertices, as numpy skins them
+        ids = gpu.levels.vertices[level[i]]
+        assert np.isfinite(p[i, ids]).all() and np.isfinite(p[i]).all(axis=1).sum() == ids.size
+        assert np.linalg.norm(p[i, ids] - ref[i, ids], axis=-1).max() < 1e-4
     gpu.compact = False
     gpu.pose(0.6)
     gpu.cull(cam)
     gpu.skin()
     np.testing.assert_array_equal(gpu.visible(), seen)
     assert gpu.skinned().all()
-    batches = np.frombuffer(gpu.batches.read(), layout.SKIN_BATCH.dtype)
+    batches = np.frombuffer(gpu.batches.read(), layout.SKIN_BATCH.dtype).reshape(-1, LOD_MAX)
     counts = np.array([c.count for c in chunks])
-    np.testing.assert_array_equal(batches["dispatch"][:len(chunks), 1],
+    np.testing.assert_array_equal(batches["dispatch"][:len(chunks), 0, 1],
                                   -(-counts // SKIN_PEOPLE))
     assert np.linalg.norm(gpu.positions() - ref, axis=-1).max() < 1e-4
 
@@ -275,7 +284,9 @@ def test_crowd_frame_draws_each_person_where_numpy_puts_it():
     bg = np.round(np.asarray(BACKGROUND) * 255)
     drawn = np.abs(img.astype(float) - bg).max(axis=-1) > 3
     ys, xs = np.nonzero(drawn)
-    px = cam.project(gpu.positions().reshape(-1, 3))
+    # The frame drew each person at its level of detail: their vertices at that level.
+    p = gpu.positions().reshape(-1, 3)
+    px = cam.project(p[np.isfinite(p).all(axis=1)])
     np.testing.assert_allclose([xs.min(), ys.min()], px[:, :2].min(axis=0), atol=2.0)
     np.testing.assert_allclose([xs.max() + 1, ys.max() + 1], px[:, :2].max(axis=0), atol=2.0)
     dominant = np.argmax(img[drawn].astype(int), axis=1)

@@ -73,9 +73,19 @@ class CrowdGPU:
         self.num_nodes = template.num_nodes
         self.max_block = max_block_bytes or context.max_storage_block_bytes(self.ctx)
         self.align = SSBO_OFFSET_ALIGN
-        # Output entries per person, padded so every person's range starts aligned.
+        self.root_joint = culling.root_joint(template)
+        self.root_bind = culling.bind_joint_positions(template)[self.root_joint]
+        self.radius = culling.reach_radius(template)
+        self.levels = lod.levels_for(template)
+        self.switch = lod.switch_pixels(self.levels, self.radius)
+        if len(self.levels.count) > LOD_MAX:
+            raise ValueError(f"{template.name}: {len(self.levels.count)} levels of detail, "
+                             f"the cull pass chooses from at most {LOD_MAX}")
+        # Output entries per person at each level, padded so every range starts aligned; a
+        # chunk's output holds each level's slots in turn, room for all its people in each.
         per = self.align // math.gcd(self.align, 16)
-        self.stride = -(-self.num_vertices // per) * per
+        self.strides = [-(-v.size // per) * per for v in self.levels.vertices]
+        self.stride = self.strides[0]
         defines = {"MAX_NODES": self.num_nodes}
         skin_defines: dict[str, object] = {"SKIN_PEOPLE": SKIN_PEOPLE}
         if model is not None:
@@ -87,14 +97,11 @@ class CrowdGPU:
         self.cull_prog = shaders.compute(self.ctx, "cull.comp", {"LOD_MAX": LOD_MAX,
                                                                  "SKIN_PEOPLE": SKIN_PEOPLE})
         self.draw_prog = shaders.program(self.ctx, "crowd.vert", "mesh.frag")
-        self.root_joint = culling.root_joint(template)
-        self.root_bind = culling.bind_joint_positions(template)[self.root_joint]
-        self.radius = culling.reach_radius(template)
-        self.levels = lod.build_levels(template)
         self.use_lod = True
         self.compact = True
         self._culled = False
-        self.indices = self.ctx.buffer(self.levels.indices.tobytes())
+        self.indices = self.ctx.buffer(np.concatenate(
+            [self.levels.local_indices(k) for k in range(len(self.levels.count))]).tobytes())
         self.vertex_colors = self.ctx.buffer(reserve=layout.VEC4_BYTES * self.num_vertices)
         self.vertex_colors.clear()
         self.use_vertex_colors = False
@@ -109,7 +116,9 @@ class CrowdGPU:
         t = self.template
         v = layout.VERTEX.zeros(t.num_vertices)
         v["position"][:, :3] = t.positions
-        v["position"][:, 3] = 1.0
+        # The template vertex it is, which the skin pass passes on to the draw (its colour in
+        # segment pictures, at any level).
+        v["position"][:, 3] = np.arange(t.num_vertices)
         v["normal"][:, :3] = t.normals
         v["joints"] = t.joints
         v["weights"] = t.weights
@@ -130,24 +139,31 @@ class CrowdGPU:
         nodes[:self.num_nodes, 0] = t.node_parents
         nodes[:self.num_joints, 1] = t.skin_joints
         ibm = to_gl(t.inverse_bind)
-        static = [("VERTICES", v), ("CLIP_FRAMES", frames), ("CLIPS", clips), ("NODES", nodes),
+        static = [("CLIP_FRAMES", frames), ("CLIPS", clips), ("NODES", nodes),
                   ("INVERSE_BIND", ibm)]
+        # Each level's vertices (and their basis rows, whose terms all levels share) apart.
+        per_level = [{"VERTICES": v[ids]} for ids in self.levels.vertices]
         if self.model is not None:
             bv, terms = template_basis(self.ctx, self.model, self.max_block)
-            static += [("BASIS_VERTICES", bv), ("BASIS_TERMS", terms)]
+            static += [("BASIS_TERMS", terms)]
+            for data, ids in zip(per_level, self.levels.vertices, strict=True):
+                data["BASIS_VERTICES"] = bv[ids]
+        static += list(per_level[0].items())
         for name, data in static:
             if data.nbytes > self.max_block:
                 raise ValueError(f"{t.name}: {name.lower()} need {data.nbytes} bytes, more than "
                                  f"one storage block may hold here ({self.max_block})")
         self._static = {name: self.ctx.buffer(data.tobytes()) for name, data in static}
+        self._level_static = [{name: self.ctx.buffer(data.tobytes())
+                               for name, data in level.items()} for level in per_level]
 
     def _per_person_bytes(self) -> dict[str, int]:
         return {"INSTANCES": layout.INSTANCE.dtype.itemsize,
                 "PALETTE": layout.VEC4_BYTES * layout.PALETTE_ROWS * self.num_joints,
-                "OUT_POSITIONS": layout.VEC4_BYTES * self.stride,
-                "OUT_NORMALS": layout.VEC4_BYTES * self.stride,
+                "OUT_POSITIONS": layout.VEC4_BYTES * sum(self.strides),
+                "OUT_NORMALS": layout.VEC4_BYTES * sum(self.strides),
                 "COMMANDS": layout.DRAW_COMMAND.dtype.itemsize,
-                "SKIN_LIST": layout.FLOAT_BYTES,
+                "SKIN_LIST": layout.FLOAT_BYTES * len(self.strides),
                 **({"COEFFICIENTS": layout.FLOAT_BYTES * self.coef_stride,
                     "BODY_NODES": layout.VEC4_BYTES * self.num_nodes,
                     "BODY_INVERSE_BIND": layout.MAT4_BYTES * self.num_joints}
@@ -200,7 +216,7 @@ class CrowdGPU:
         self.out_normals = self.ctx.buffer(reserve=max(per["OUT_NORMALS"] * n, 16))
         self.commands = self.ctx.buffer(reserve=max(per["COMMANDS"] * n, 16))
         self.skin_list = self.ctx.buffer(reserve=max(per["SKIN_LIST"] * n, 16))
-        self.batches = self.ctx.buffer(reserve=layout.SKIN_BATCH.dtype.itemsize
+        self.batches = self.ctx.buffer(reserve=layout.SKIN_BATCH.dtype.itemsize * LOD_MAX
                                        * max(len(self.chunks()), 1))
         for buf in (self.palette, self.out_positions, self.out_normals, self.commands,
                     self.skin_list, self.batches):
@@ -232,6 +248,17 @@ class CrowdGPU:
         for name in names:
             self._static[name].bind_to_storage_buffer(layout.BINDINGS[name])
 
+    def _output_base(self, chunk: Chunk, level: int) -> int:
+        """The first output entry of a chunk's slots at `level`."""
+        return chunk.start * sum(self.strides) + chunk.count * sum(self.strides[:level])
+
+    def _bind_output(self, chunk: Chunk, level: int) -> None:
+        for buf, name in ((self.out_positions, "OUT_POSITIONS"),
+                          (self.out_normals, "OUT_NORMALS")):
+            buf.bind_to_storage_buffer(layout.BINDINGS[name],
+                                       offset=self._output_base(chunk, level) * layout.VEC4_BYTES,
+                                       size=chunk.count * self.strides[level] * layout.VEC4_BYTES)
+
     def _bind_chunk(self, chunk: Chunk, *names: str) -> None:
         per = self._per_person_bytes()
         bufs = {"INSTANCES": self.instances, "PALETTE": self.palette,
@@ -260,22 +287,27 @@ class CrowdGPU:
         when none ran since the last pose) into their slots of the output buffers."""
         if not self._culled:
             self.cull(None)
-        self._bind_static("VERTICES")
         prog = self.skin_prog
         deform = ()
         if self.model is not None:
-            self._bind_static("BASIS_VERTICES", "BASIS_TERMS")
+            self._bind_static("BASIS_TERMS")
             deform = ("COEFFICIENTS",)
-        prog["u_vertices"].value = self.num_vertices
-        prog["u_stride"].value = self.stride
         prog["u_joints"].value = self.num_joints
         self.batches.bind_to_storage_buffer(layout.BINDINGS["SKIN_BATCHES"])
         size = layout.SKIN_BATCH.dtype.itemsize
+        # One dispatch per chunk and level, each as large as the cull pass made it (none for a
+        # level nobody got).
         for c, chunk in enumerate(self.chunks()):
-            self._bind_chunk(chunk, "PALETTE", "OUT_POSITIONS", "OUT_NORMALS", "SKIN_LIST",
-                             *deform)
-            prog["u_chunk"].value = c
-            prog.run_indirect(self.batches, offset=c * size)
+            self._bind_chunk(chunk, "PALETTE", "SKIN_LIST", *deform)
+            for k, stride in enumerate(self.strides):
+                for name, buf in self._level_static[k].items():
+                    buf.bind_to_storage_buffer(layout.BINDINGS[name])
+                self._bind_output(chunk, k)
+                prog["u_vertices"].value = int(self.levels.vertices[k].size)
+                prog["u_stride"].value = stride
+                prog["u_list_base"].value = k * chunk.count
+                prog["u_chunk"].value = c * LOD_MAX + k
+                prog.run_indirect(self.batches, offset=(c * LOD_MAX + k) * size)
         self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT
                                 | moderngl.VERTEX_ATTRIB_ARRAY_BARRIER_BIT)
 
@@ -286,13 +318,14 @@ class CrowdGPU:
         prog = self.cull_prog
         keep_all = camera is None or not self.compact
         chunks = self.chunks()
-        batch = layout.SKIN_BATCH.zeros(max(len(chunks), 1))
-        batch["dispatch"][:, 0] = -(-self.num_vertices // layout.SKIN_GROUP)
-        batch["dispatch"][:, 2] = 1
-        if keep_all:
+        batch = layout.SKIN_BATCH.zeros((max(len(chunks), 1), LOD_MAX))
+        sizes = [v.size for v in self.levels.vertices]
+        batch["dispatch"][:, :len(sizes), 0] = -(-np.array(sizes) // layout.SKIN_GROUP)
+        batch["dispatch"][..., 2] = 1
+        if keep_all:   # everyone at level 0, in their own slot
             counts = np.array([c.count for c in chunks], dtype=np.int64)
-            batch["dispatch"][:len(chunks), 1] = -(-counts // SKIN_PEOPLE)
-            batch["kept"][:len(chunks), 0] = counts
+            batch["dispatch"][:len(chunks), 0, 1] = -(-counts // SKIN_PEOPLE)
+            batch["kept"][:len(chunks), 0, 0] = counts
         self.batches.write(batch.tobytes())
         self.batches.bind_to_storage_buffer(layout.BINDINGS["SKIN_BATCHES"])
         prog["u_keep_all"].value = keep_all
@@ -307,7 +340,6 @@ class CrowdGPU:
         prog["u_root_joint"].value = self.root_joint
         prog["u_root_bind"].value = tuple(float(x) for x in self.root_bind)
         prog["u_radius"].value = self.radius
-        prog["u_stride"].value = self.stride
         prog["u_eye"].value = eye
         prog["u_pixels_per_radian"].value = ppr
         levels = len(self.levels.count) if self.use_lod else 1
@@ -315,13 +347,15 @@ class CrowdGPU:
         prog["u_levels"].value = levels
         prog["u_lod_first"].value = tuple(int(x) for x in self.levels.first) + (0,) * pad
         prog["u_lod_count"].value = tuple(int(x) for x in self.levels.count) + (0,) * pad
-        prog["u_lod_pixels"].value = tuple(lod.LOD_PIXELS) + (0.0,) * (LOD_MAX
-                                                                       - len(lod.LOD_PIXELS))
+        prog["u_lod_pixels"].value = self.switch + (0.0,) * (LOD_MAX - len(self.switch))
+        prog["u_lod_stride"].value = tuple(self.strides) + (0,) * pad
         for c, chunk in enumerate(chunks):
             self._bind_chunk(chunk, "PALETTE", "COMMANDS", "SKIN_LIST")
             prog["u_count"].value = chunk.count
             prog["u_first"].value = chunk.start
             prog["u_chunk"].value = c
+            prog["u_output_base"].value = tuple(
+                self._output_base(chunk, k) for k in range(len(self.strides))) + (0,) * pad
             prog.run(group_x=-(-chunk.count // layout.POSE_GROUP))
         self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT
                                 | moderngl.COMMAND_BARRIER_BIT)
@@ -343,7 +377,6 @@ class CrowdGPU:
         prog["u_view_proj"].write(to_gl(camera.view_proj).tobytes())
         prog["u_eye"].value = tuple(float(x) for x in camera.eye)
         prog["u_vertex_colors"].value = self.use_vertex_colors
-        prog["u_stride"].value = self.stride
         self.vertex_colors.bind_to_storage_buffer(layout.BINDINGS["VERTEX_COLORS"])
         self.vao.render_indirect(self.commands, moderngl.TRIANGLES, count=self.count)
 
@@ -359,14 +392,20 @@ class CrowdGPU:
 
     def _read(self, buf: moderngl.Buffer, first: int, count: int | None) -> np.ndarray:
         count = self.count - first if count is None else count
-        base = self.commands_array()["base_vertex"][first:first + count]
+        cmd = self.commands_array()[first:first + count]
+        level = self.level_of(cmd)
         out = np.full((count, self.num_vertices, 3), np.nan, np.float32)
-        per = layout.VEC4_BYTES * self.stride
-        for i in np.nonzero(base >= 0)[0]:
-            raw = buf.read(size=per, offset=int(base[i]) * layout.VEC4_BYTES)
-            out[i] = np.frombuffer(raw, np.float32).reshape(self.stride, 4)[
-                :self.num_vertices, :3]
+        for i in np.nonzero(cmd["base_vertex"] >= 0)[0]:
+            ids = self.levels.vertices[level[i]]
+            raw = buf.read(size=ids.size * layout.VEC4_BYTES,
+                           offset=int(cmd["base_vertex"][i]) * layout.VEC4_BYTES)
+            out[i, ids] = np.frombuffer(raw, np.float32).reshape(ids.size, 4)[:, :3]
         return out
+
+    def level_of(self, commands: np.ndarray | None = None) -> np.ndarray:
+        """(N,) the level of detail of each person's command (the last cull pass's)."""
+        cmd = self.commands_array() if commands is None else commands
+        return np.searchsorted(self.levels.first, cmd["first_index"], side="right") - 1
 
     def skinned(self) -> np.ndarray:
         """(N,) bool: the people the last skin pass skinned (their slot's output)."""
@@ -374,7 +413,8 @@ class CrowdGPU:
 
     def positions(self, first: int = 0, count: int | None = None) -> np.ndarray:
         """(n, V, 3) float32 skinned positions of people [first, first + count) (default all)
-        from the last skin pass, NaN for people it did not skin."""
+        from the last skin pass, NaN for people it did not skin and, at a coarser level of
+        detail, for the template vertices the level does not have."""
         return self._read(self.out_positions, first, count)
 
     def normals(self, first: int = 0, count: int | None = None) -> np.ndarray:
@@ -391,7 +431,8 @@ class CrowdGPU:
         return out
 
     def release(self) -> None:
-        for buf in [self.indices, self.vertex_colors, *self._people, *self._static.values()]:
+        for buf in [self.indices, self.vertex_colors, *self._people, *self._static.values(),
+                    *(b for level in self._level_static for b in level.values())]:
             buf.release()
         self._people = []
         self._static = {}
