@@ -2,7 +2,7 @@
 
 Per crowd size N: the time of each pass, the wall time of a whole frame (pose, cull, skin,
 draw, finish), the people the cull pass kept for skinning, the skin pass's vertex throughput
-(over the vertices it skinned), and in the same run the
+(over the vertices it skinned, each person at its level of detail), and in the same run the
 numpy reference skinning and a dense SMPL-style LBS in PyTorch (every vertex blends all J
 joint matrices through a dense (V, J) weight matrix, the formulation of smplx's `lbs`;
 optional — torch need not be installed) on the same template, plus the largest distance
@@ -176,10 +176,12 @@ def run_bench(template: Template, sizes: list[int], size: tuple[int, int] = (640
         cpu_pal = pal[:min(n, CPU_PEOPLE)]
         skin_ms = totals["skin"] / frames
         kept = int(skinned.sum())
+        # Each skinned person at its level of detail's vertices.
+        vertices = int(sum(gpu.levels.vertices[k].size for k in gpu.level_of()[skinned]))
         run = Run(instances=n, skinned=kept, frame_ms=frame_total / frames * 1000,
                   pose_ms=totals["pose"] / frames, skin_ms=skin_ms,
                   cull_ms=totals["cull"] / frames, draw_ms=totals["draw"] / frames,
-                  skin_verts_per_s=kept * template.num_vertices / (skin_ms / 1000),
+                  skin_verts_per_s=vertices / (skin_ms / 1000),
                   numpy_verts_per_s=numpy_throughput(template, cpu_pal),
                   torch_lbs_verts_per_s=torch_throughput(template, cpu_pal),
                   max_abs_err_m=err)
