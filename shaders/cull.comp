@@ -23,6 +23,9 @@ layout(std430, binding = BINDING_PALETTE) readonly buffer Palette { vec4 palette
 layout(std430, binding = BINDING_COMMANDS) writeonly buffer Commands { DrawCommand commands[]; };
 // Per chunk person slot -> the person (relative to the chunk), in the order slots were taken.
 layout(std430, binding = BINDING_SKIN_LIST) writeonly buffer SkinList { uint skin_list[]; };
+// Each person's level of detail in the last frame: a level changes only once the size has
+// moved HYSTERESIS past the switch (no flicker for a size that wobbles about it).
+layout(std430, binding = BINDING_LAST_LEVELS) buffer LastLevels { uint last_levels[]; };
 layout(std430, binding = BINDING_SKIN_BATCHES) coherent buffer SkinBatches {
     SkinBatch batches[];
 };
@@ -57,10 +60,13 @@ void main() {
         visible = visible && dot(u_planes[k].xyz, c) + u_planes[k].w >= -u_radius;
     }
     float pixels = 2.0 * u_radius * u_pixels_per_radian / max(distance(c, u_eye), 1e-6);
-    uint level = 0u;
+    uint coarser = 0u;   // the level were the person getting smaller ...
+    uint finer = 0u;     // ... and were they getting larger
     for (uint k = 0u; k + 1u < u_levels; ++k) {
-        level += pixels < u_lod_pixels[k] ? 1u : 0u;
+        coarser += pixels < u_lod_pixels[k] * (1.0 - HYSTERESIS) ? 1u : 0u;
+        finer += pixels < u_lod_pixels[k] * (1.0 + HYSTERESIS) ? 1u : 0u;
     }
+    uint level = clamp(last_levels[i], coarser, finer);
     uint person = u_first + i;
     int base = -1;
     if (u_keep_all) {
@@ -74,6 +80,7 @@ void main() {
         atomicMax(batches[b].dispatch.y, slot / uint(SKIN_PEOPLE) + 1u);
         base = int(u_output_base[level] + slot * u_lod_stride[level]);
     }
+    last_levels[i] = level;
     commands[i] = DrawCommand(u_lod_count[level], visible ? 1u : 0u, u_lod_first[level], base,
                               person);
 }

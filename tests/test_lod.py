@@ -141,3 +141,31 @@ def test_gpu_picks_the_level_the_twin_picks_and_skins_it_as_numpy(female):
         assert np.isfinite(p[i, ids]).all()
         assert np.isnan(np.delete(p[i], ids, axis=0)).all()
         assert np.linalg.norm(p[i, ids] - ref[i, ids], axis=-1).max() < 1e-4
+
+
+def test_a_size_that_wobbles_about_a_switch_keeps_its_level(female):
+    """Hysteresis: a person whose size on screen wobbles 4% about the first switch keeps
+    the level it had; 15% past it, the level changes, on the GPU as in the numpy twin."""
+    tpl, _ = female
+    baked = bake_clips(tpl, ["walk"])
+    crowd = Crowd(clip=np.zeros(1, int), phase=np.zeros(1), speed=np.ones(1),
+                  position=np.zeros((1, 3)), heading=np.zeros(1))
+    gpu = CrowdGPU(tpl, baked)
+    gpu.set_crowd(crowd)
+    gpu.pose(0.0)
+    pal = crowd_palette(tpl, baked, crowd, 0.0)
+    centre = culling.sphere_centres(pal, gpu.root_joint, gpu.root_bind)[0]
+    proj = perspective(np.radians(40), 1.5, 0.1, 500.0)
+    ppr = 320 / 2 * float(proj[1, 1])
+    at_switch = 2.0 * gpu.radius * ppr / gpu.switch[0]       # distance of the first switch
+    last = None
+    seen = []
+    for scale in (1.0, 0.96, 1.04, 0.97, 1.03, 1.15, 1.0, 0.96, 0.85, 1.0):
+        eye = centre + np.array([0.0, 0.0, at_switch * scale])
+        cam = Camera(look_at(eye, centre), proj, 480, 320)
+        gpu.cull(cam)
+        px = culling.sphere_pixels(centre[None], cam.eye, gpu.radius, pixels_per_radian(cam))
+        last = lod.choose_level(px, gpu.switch, last)
+        np.testing.assert_array_equal(gpu.level_of(), last)
+        seen.append(int(last[0]))
+    assert seen == [0, 0, 0, 0, 0, 1, 1, 1, 0, 0], seen

@@ -214,6 +214,7 @@ BINDINGS = {
     "BASIS_OUT": 18,
     "SKIN_LIST": 19,
     "SKIN_BATCHES": 20,
+    "LAST_LEVELS": 21,
 }
 
 

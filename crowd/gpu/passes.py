@@ -94,8 +94,9 @@ class CrowdGPU:
             skin_defines.update(USE_DEFORM=1, COEF_STRIDE=self.coef_stride)
         self.pose_prog = shaders.compute(self.ctx, "pose.comp", defines)
         self.skin_prog = shaders.compute(self.ctx, "skin.comp", skin_defines)
-        self.cull_prog = shaders.compute(self.ctx, "cull.comp", {"LOD_MAX": LOD_MAX,
-                                                                 "SKIN_PEOPLE": SKIN_PEOPLE})
+        self.cull_prog = shaders.compute(self.ctx, "cull.comp", {
+            "LOD_MAX": LOD_MAX, "SKIN_PEOPLE": SKIN_PEOPLE,
+            "HYSTERESIS": f"{lod.HYSTERESIS:.6f}"})
         self.draw_prog = shaders.program(self.ctx, "crowd.vert", "mesh.frag")
         self.use_lod = True
         self.compact = True
@@ -164,6 +165,7 @@ class CrowdGPU:
                 "OUT_NORMALS": layout.VEC4_BYTES * sum(self.strides),
                 "COMMANDS": layout.DRAW_COMMAND.dtype.itemsize,
                 "SKIN_LIST": layout.FLOAT_BYTES * len(self.strides),
+                "LAST_LEVELS": layout.FLOAT_BYTES,
                 **({"COEFFICIENTS": layout.FLOAT_BYTES * self.coef_stride,
                     "BODY_NODES": layout.VEC4_BYTES * self.num_nodes,
                     "BODY_INVERSE_BIND": layout.MAT4_BYTES * self.num_joints}
@@ -216,14 +218,15 @@ class CrowdGPU:
         self.out_normals = self.ctx.buffer(reserve=max(per["OUT_NORMALS"] * n, 16))
         self.commands = self.ctx.buffer(reserve=max(per["COMMANDS"] * n, 16))
         self.skin_list = self.ctx.buffer(reserve=max(per["SKIN_LIST"] * n, 16))
+        self.last_levels = self.ctx.buffer(reserve=max(per["LAST_LEVELS"] * n, 16))
         self.batches = self.ctx.buffer(reserve=layout.SKIN_BATCH.dtype.itemsize * LOD_MAX
                                        * max(len(self.chunks()), 1))
         for buf in (self.palette, self.out_positions, self.out_normals, self.commands,
-                    self.skin_list, self.batches):
+                    self.skin_list, self.batches, self.last_levels):
             buf.clear()
         self._culled = False
         self._people = [self.instances, self.palette, self.out_positions, self.out_normals,
-                        self.commands, self.skin_list, self.batches]
+                        self.commands, self.skin_list, self.batches, self.last_levels]
         self._bodies = {}
         if self.model is not None:
             coef = np.zeros((n, self.coef_stride), np.float32)
@@ -263,7 +266,8 @@ class CrowdGPU:
         per = self._per_person_bytes()
         bufs = {"INSTANCES": self.instances, "PALETTE": self.palette,
                 "OUT_POSITIONS": self.out_positions, "OUT_NORMALS": self.out_normals,
-                "COMMANDS": self.commands, "SKIN_LIST": self.skin_list, **self._bodies}
+                "COMMANDS": self.commands, "SKIN_LIST": self.skin_list,
+                "LAST_LEVELS": self.last_levels, **self._bodies}
         for name in names:
             bufs[name].bind_to_storage_buffer(layout.BINDINGS[name], offset=chunk.start *
                                               per[name], size=chunk.count * per[name])
@@ -350,7 +354,7 @@ class CrowdGPU:
         prog["u_lod_pixels"].value = self.switch + (0.0,) * (LOD_MAX - len(self.switch))
         prog["u_lod_stride"].value = tuple(self.strides) + (0,) * pad
         for c, chunk in enumerate(chunks):
-            self._bind_chunk(chunk, "PALETTE", "COMMANDS", "SKIN_LIST")
+            self._bind_chunk(chunk, "PALETTE", "COMMANDS", "SKIN_LIST", "LAST_LEVELS")
             prog["u_count"].value = chunk.count
             prog["u_first"].value = chunk.start
             prog["u_chunk"].value = c

@@ -34,6 +34,8 @@ from ..template import Template
 LOD_KEEP = (0.25, 0.06, 0.015)
 # A level is used once its geometric error projects to under this many pixels.
 ERROR_PIXELS = 1.0
+# A person's level changes only once their size on screen is this share past the switch.
+HYSTERESIS = 0.1
 # fast-simplification's aggressiveness (its default): lower keeps shape better, slower.
 AGGRESSION = 7.0
 # Template vertices whose distance to a level is measured against all its triangles.
@@ -195,9 +197,15 @@ def switch_pixels(levels: Levels, radius: float, error_pixels: float = ERROR_PIX
     return tuple(float(x) for x in np.minimum.accumulate(out))
 
 
-def choose_level(sphere_pixels: np.ndarray, thresholds: tuple[float, ...]) -> np.ndarray:
-    """(N,) projected bounding-sphere diameters (px) -> (N,) level index."""
-    level = np.zeros(sphere_pixels.shape, np.int64)
+def choose_level(sphere_pixels: np.ndarray, thresholds: tuple[float, ...],
+                 last: np.ndarray | None = None, band: float = HYSTERESIS) -> np.ndarray:
+    """(N,) projected bounding-sphere diameters (px) and each person's level in the last
+    frame (None: level 0, as the GPU starts) -> (N,) level index. A level changes only once
+    the size is `band` past its switch."""
+    coarser = np.zeros(sphere_pixels.shape, np.int64)
+    finer = np.zeros(sphere_pixels.shape, np.int64)
     for t in thresholds:
-        level += sphere_pixels < t
-    return level
+        coarser += sphere_pixels < t * (1.0 - band)
+        finer += sphere_pixels < t * (1.0 + band)
+    last = np.zeros(sphere_pixels.shape, np.int64) if last is None else last
+    return np.clip(last, coarser, finer)
