@@ -14,7 +14,10 @@ pictures of the baseline and of the levels are compared: the mean absolute diffe
 frame (grey levels), and written to --out for looking at.
 
     .venv/bin/python benchmarks/bench_frame.py [--scene scenes/plaza.toml] [--size 1280x720]
-        [--frames 3] [--time 4.0] [--out out/bench_frame]
+        [--frames 3] [--time 4.0] [--out out/bench_frame] [--error-pixels 1.0 0.5]
+
+--error-pixels runs the levels once per value: the error on screen at which a level is used
+(`crowd.view.lod.ERROR_PIXELS`), the trade of frame time against picture.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from crowd.gpu import context
 from crowd.gpu.passes import pipelines_for, render_frame
 from crowd.scene.files import load_scene
 from crowd.scene.people import build_groups, scene_camera
+from crowd.view import lod
 
 ROOT = Path(__file__).resolve().parents[1]
 MODES = {"baseline": (False, False), "cull first": (True, False), "levels": (True, True)}
@@ -43,6 +47,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--time", type=float, default=4.0)
     ap.add_argument("--out", default=str(ROOT / "out" / "bench_frame"))
+    ap.add_argument("--error-pixels", type=float, nargs="+", default=[lod.ERROR_PIXELS])
     args = ap.parse_args()
     w, h = (int(x) for x in args.size.split("x"))
     ctx = context.headless()
@@ -55,9 +60,14 @@ def main() -> None:
     cam = scene_camera(sc, w, h)
     pictures = {}
     best = {}
-    for name, (compact, use_lod) in MODES.items():
+    modes = [(name, compact, use_lod, lod.ERROR_PIXELS)
+             for name, (compact, use_lod) in MODES.items() if not use_lod]
+    modes += [(f"levels {e:g} px" if len(args.error_pixels) > 1 else "levels", True, True, e)
+              for e in args.error_pixels]
+    for name, compact, use_lod, error in modes:
         for p in pipelines:
             p.compact, p.use_lod = compact, use_lod
+            p.switch = lod.switch_pixels(p.levels, p.radius, error)
         times = []
         for f in range(args.frames + 1):
             ctx.finish()
@@ -79,10 +89,12 @@ def main() -> None:
     out = Path(args.out)
     for name, rgb in pictures.items():
         write_png(out / f"{name.replace(' ', '_')}.png", rgb)
-    diff = np.abs(pictures["levels"].astype(float) - pictures["baseline"].astype(float))
-    print(f"  levels vs baseline: {best['baseline'] / best['levels']:.1f}x faster a frame; "
-          f"cull first {best['baseline'] / best['cull first']:.1f}x; mean abs difference "
-          f"{diff.mean():.2f} grey levels; pictures in {out}")
+    print(f"  cull first: {best['baseline'] / best['cull first']:.1f}x faster a frame than "
+          f"the baseline; pictures in {out}")
+    for name, *_ in modes[2:]:
+        diff = np.abs(pictures[name].astype(float) - pictures["baseline"].astype(float))
+        print(f"  {name}: {best['baseline'] / best[name]:.1f}x faster a frame than the "
+              f"baseline; mean abs difference {diff.mean():.2f} grey levels")
 
 
 if __name__ == "__main__":

@@ -16,7 +16,8 @@ are the simplification's, over those vertices; none repeats or degenerates.
 A level's geometric error is the largest distance from a template vertex to the level's surface
 (each vertex against the triangles round the vertex it was collapsed into). A person switches to
 level k once that error, seen at their distance, spans under ERROR_PIXELS: the sphere holding
-them (radius R) is then under 2 R ERROR_PIXELS / error_k pixels across.
+them (radius R) is then under 2 R ERROR_PIXELS / error_k pixels across; and back only once
+their size is HYSTERESIS past that (no flicker for a size that wobbles about it).
 """
 
 from __future__ import annotations
@@ -32,8 +33,10 @@ from ..template import Template
 
 # Share of the template's vertices each coarser level keeps.
 LOD_KEEP = (0.25, 0.06, 0.015)
-# A level is used once its geometric error projects to under this many pixels.
-ERROR_PIXELS = 1.0
+# A level is used once its geometric error projects to under this many pixels: the plaza at
+# 1280x720 is 16x faster a frame than with everyone at level 0 and 1.7 grey levels from it
+# on average (1 px: 25x and 2.1; benchmarks/RESULTS.md).
+ERROR_PIXELS = 0.6
 # A person's level changes only once their size on screen is this share past the switch.
 HYSTERESIS = 0.1
 # fast-simplification's aggressiveness (its default): lower keeps shape better, slower.
