@@ -149,8 +149,7 @@ class CrowdGPU:
             static += [("BASIS_TERMS", terms)]
             for data, ids in zip(per_level, self.levels.vertices, strict=True):
                 data["BASIS_VERTICES"] = bv[ids]
-        static += list(per_level[0].items())
-        for name, data in static:
+        for name, data in static + [item for level in per_level for item in level.items()]:
             if data.nbytes > self.max_block:
                 raise ValueError(f"{t.name}: {name.lower()} need {data.nbytes} bytes, more than "
                                  f"one storage block may hold here ({self.max_block})")
