@@ -6,9 +6,11 @@
 // none otherwise. The sphere's size on screen picks the level of detail (its index range).
 // A kept person takes the next slot of its chunk from the chunk's atomic counter: the skin
 // pass then deforms and skins only the slots handed out (its dispatch grows with them), into
-// the slot's range of the output, which the command's base vertex points at. With u_keep_all
-// every person keeps its own slot, whatever the frustum says (the path that skins everyone).
-// Twins: crowd/view/culling.py, crowd/view/lod.py, crowd.view.culling.compact.
+// the slot's range of the output, which the command's base vertex points at. A level whose
+// slots are all taken (u_lod_slots) sends the person on to the next, coarser one (the
+// coarsest has room for everyone). With u_keep_all every person keeps its own slot, whatever
+// the frustum says (the path that skins everyone).
+// Twins: crowd/view/culling.py, crowd/view/lod.py (choose_level, level_counts).
 
 #ifndef LOD_MAX
 #error "LOD_MAX (the most levels of detail) must be defined"
@@ -47,6 +49,7 @@ uniform uint u_chunk;        // this dispatch's chunk: its SkinBatch records are
                              // u_chunk * LOD_MAX, one per level
 uniform uint u_lod_stride[LOD_MAX];   // output entries per slot at each level
 uniform uint u_output_base[LOD_MAX];  // first output entry of this chunk's slots per level
+uniform uint u_lod_slots[LOD_MAX];    // this chunk's slots per level
 uniform bool u_keep_all;     // every person keeps its own slot (skinned whether seen or not)
 
 void main() {
@@ -74,11 +77,21 @@ void main() {
         skin_list[i] = i;
         base = int(u_output_base[0] + i * u_lod_stride[0]);
     } else if (visible) {
-        uint b = u_chunk * uint(LOD_MAX) + level;
-        uint slot = atomicAdd(batches[b].kept.x, 1u);
-        skin_list[level * u_count + slot] = i;
-        atomicMax(batches[b].dispatch.y, slot / uint(SKIN_PEOPLE) + 1u);
-        base = int(u_output_base[level] + slot * u_lod_stride[level]);
+        for (; level < u_levels; ++level) {   // the coarsest level always has a slot
+            uint b = u_chunk * uint(LOD_MAX) + level;
+            uint slot = atomicAdd(batches[b].kept.x, 1u);
+            if (slot < u_lod_slots[level]) {
+                skin_list[level * u_count + slot] = i;
+                atomicMax(batches[b].dispatch.y, slot / uint(SKIN_PEOPLE) + 1u);
+                base = int(u_output_base[level] + slot * u_lod_stride[level]);
+                break;
+            }
+            // Full: give the slot back (every taker past the last slot does, so the counter
+            // ends at the slots handed out) and try the next level.
+            atomicAdd(batches[b].kept.x, 0xFFFFFFFFu);
+        }
+        visible = base >= 0;
+        level = min(level, u_levels - 1u);
     }
     last_levels[i] = level;
     commands[i] = DrawCommand(u_lod_count[level], visible ? 1u : 0u, u_lod_first[level], base,

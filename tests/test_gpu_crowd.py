@@ -230,7 +230,7 @@ def test_the_skin_pass_skins_the_people_in_view_once_each(block):
             start = chunk.start * levels + k * chunk.count
             listed = chunk.start + order[start:start + kept]
             np.testing.assert_array_equal(np.sort(listed), here)
-            slot = (cmd["base_vertex"][listed] - gpu._output_base(chunk, k)) // gpu.strides[k]
+            slot = (cmd["base_vertex"][listed] - chunk.out_base[k]) // gpu.strides[k]
             np.testing.assert_array_equal(slot, np.arange(kept))
     ref, _ = linear_blend_skin(tpl.positions, tpl.normals, tpl.joints, tpl.weights, pal)
     p = gpu.positions()

@@ -143,6 +143,63 @@ def test_gpu_picks_the_level_the_twin_picks_and_skins_it_as_numpy(female):
         assert np.linalg.norm(p[i, ids] - ref[i, ids], axis=-1).max() < 1e-4
 
 
+def test_a_full_level_sends_people_on_to_the_next_and_each_is_skinned_once(female):
+    """Level caps (`level_people`): with room for 2 people at level 0 and 3 at level 1, a
+    crowd wanting more takes the next coarser level, in the numbers the twin says; every
+    person in view is still skinned exactly once, at the level drawn, as numpy skins them,
+    and the output buffers hold only the slots."""
+    tpl, _ = female
+    baked = bake_clips(tpl, ["walk"])
+    n = 12
+    x = np.linspace(-1.5, 1.5, n)
+    crowd = Crowd(clip=np.zeros(n, int), phase=np.linspace(0, 1, n), speed=np.ones(n),
+                  position=np.stack([x, np.zeros(n), -np.abs(x) * 2], -1),
+                  heading=np.zeros(n))
+    cam = Camera(look_at(np.array([0.0, 1.6, 5.0]), np.array([0.0, 1.0, -10.0])),
+                 perspective(np.radians(60), 1.5, 0.1, 200.0), 480, 320)
+    full = CrowdGPU(tpl, baked)
+    capped = CrowdGPU(tpl, baked, level_people=(2, 3))
+    for gpu in (full, capped):
+        gpu.set_crowd(crowd)
+        gpu.pose(0.2)
+        gpu.cull(cam)
+        gpu.skin()
+    wanted = full.level_of()[full.visible()]
+    assert (wanted == 0).sum() >= 5
+    got = capped.level_of()[capped.visible()]
+    slots = capped.chunks()[0].slots
+    assert slots[:2] == (2, 3)
+    np.testing.assert_array_equal(np.bincount(got, minlength=4),
+                                  lod.level_counts(np.bincount(wanted, minlength=4), slots))
+    np.testing.assert_array_equal(capped.visible(), full.visible())
+    assert (got >= wanted).all()                  # nobody gets a finer level than wanted
+    assert capped.output_entries() < full.output_entries()
+    cmd = capped.commands_array()
+    base = cmd["base_vertex"][capped.visible()]
+    assert np.unique(base).size == base.size      # one slot each
+    pal = crowd_palette(tpl, baked, crowd, 0.2)
+    ref, _ = linear_blend_skin(tpl.positions, tpl.normals, tpl.joints, tpl.weights, pal)
+    p = capped.positions()
+    level = capped.level_of()
+    for i in np.nonzero(capped.visible())[0]:
+        ids = capped.levels.vertices[level[i]]
+        assert np.linalg.norm(p[i, ids] - ref[i, ids], axis=-1).max() < 1e-4
+    # The old path needs room for everyone at level 0: refused, not overrun.
+    with pytest.raises(ValueError, match="level_people"):
+        capped.cull(None)
+    for gpu in (full, capped):
+        gpu.release()
+
+
+def test_level_counts_cascade():
+    np.testing.assert_array_equal(lod.level_counts(np.array([5, 1, 0, 2]), (2, 3, 12, 12)),
+                                  [2, 3, 1, 2])
+    np.testing.assert_array_equal(lod.level_counts(np.array([1, 1, 1, 1]), (2, 3, 12, 12)),
+                                  [1, 1, 1, 1])
+    with pytest.raises(ValueError, match="no slot"):
+        lod.level_counts(np.array([9, 0]), (2, 3))
+
+
 def test_a_size_that_wobbles_about_a_switch_keeps_its_level(female):
     """Hysteresis: a person whose size on screen wobbles 4% about the first switch keeps
     the level it had; 15% past it, the level changes, on the GPU as in the numpy twin."""
@@ -169,3 +226,92 @@ def test_a_size_that_wobbles_about_a_switch_keeps_its_level(female):
         np.testing.assert_array_equal(gpu.level_of(), last)
         seen.append(int(last[0]))
     assert seen == [0, 0, 0, 0, 0, 1, 1, 1, 0, 0], seen
+
+
+NEAR_FAR_SCENE = """
+[scene]
+name = "near and far"
+count = 40
+seed = 3
+
+[templates]
+female = "mannequin_female.glb"
+
+[population]
+source = "ansur2"
+female_fraction = 1.0
+
+[layout]
+kind = "paths"
+lanes = [[0.0, 3.0, 0.0, -60.0]]
+lane_width = 4.0
+
+[motion]
+clips = ["walk"]
+weights = [1.0]
+phase = "random"
+
+[camera]
+eye = [0.0, 1.7, 5.5]
+target = [0.0, 1.0, -20.0]
+fov = 40.0
+"""
+
+
+def _frame(pipelines, camera, compact, use_lod):
+    """One frame into a single-sample target (exact depth at every pixel): its RGB, and the
+    world point each pixel shows ((H, W, 3), row 0 at the bottom as GL reads it)."""
+    from crowd.gpu.passes import draw_frame
+
+    ctx = pipelines[0].ctx
+    w, h = camera.width, camera.height
+    # Not released after: as in offscreen.py, releasing a bound framebuffer trips the next.
+    fbo = ctx.framebuffer([ctx.renderbuffer((w, h), 4)], ctx.depth_renderbuffer((w, h)))
+    for p in pipelines:
+        p.compact, p.use_lod = compact, use_lod
+    draw_frame(pipelines, 2.0, camera, fbo)
+    rgb = np.frombuffer(fbo.read(components=3, alignment=1), np.uint8).reshape(h, w, 3)
+    z = np.frombuffer(fbo.read(components=1, attachment=-1, dtype="f4"),
+                      np.float32).reshape(h, w)
+    y, x = np.mgrid[0:h, 0:w]
+    ndc = np.stack([(2 * x + 1) / w - 1, (2 * y + 1) / h - 1, 2.0 * z - 1, np.ones_like(z)],
+                   -1).astype(np.float64)
+    world = ndc @ np.linalg.inv(camera.view_proj).T
+    return rgb, world[..., :3] / world[..., 3:]
+
+
+def test_near_people_are_pixel_identical_with_levels_on(tmp_path):
+    """People nearer than the first switch are drawn at level 0 from the same skinned
+    vertices either way, so every pixel showing something nearer than that (less a body's
+    radius, so no coarser person can reach it) is equal to the bit with levels on and off;
+    the whole frame is within 2 grey levels on average."""
+    from crowd.gpu.passes import pipelines_for
+    from crowd.scene.files import load_scene
+    from crowd.scene.people import build_groups, scene_camera
+
+    path = tmp_path / "near_far.toml"
+    path.write_text(NEAR_FAR_SCENE)
+    sc = load_scene(path)
+    templates = {sex: gltf_io.load(p) for sex, p in sc.templates.items()}
+    pipelines = pipelines_for(build_groups(sc, templates, None, log=lambda *a: None))
+    cam = scene_camera(sc, 640, 360)
+    try:
+        off, world_off = _frame(pipelines, cam, False, False)
+        on, world_on = _frame(pipelines, cam, True, True)
+        p = pipelines[0]
+        levels = p.level_of()[p.visible()]
+    finally:
+        for q in pipelines:
+            q.release()
+    assert (levels == 0).sum() >= 3 and (levels >= 2).sum() >= 3, np.bincount(levels)
+    # Level 1 is used once the body's sphere (radius r) spans fewer than switch[0] pixels,
+    # i.e. beyond the distance r * ppr / (switch[0] / 2).
+    first_switch = p.radius * pixels_per_radian(cam) / (p.switch[0] / 2)
+    reach = first_switch - p.radius
+    near = ((np.linalg.norm(world_off - cam.eye, axis=-1) < reach)
+            & (np.linalg.norm(world_on - cam.eye, axis=-1) < reach))
+    people = near & (world_off[..., 1] > 0.05)     # above the floor: a person
+    assert people.sum() > 2000, people.sum()
+    np.testing.assert_array_equal(on[near], off[near])
+    assert np.abs(on.astype(int) - off.astype(int)).mean() < 2.0
+    assert (on != off).any()   # the far people are drawn at their levels

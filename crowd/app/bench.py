@@ -1,12 +1,20 @@
-"""`crowd bench`: the crowd's GPU passes timed side by side with the CPU references.
+"""`crowd bench`: the crowd's GPU passes timed side by side with the CPU references, and a
+scene's frames timed the way they are drawn.
 
-Per crowd size N: the time of each pass, the wall time of a whole frame (pose, cull, skin,
-draw, finish), the people the cull pass kept for skinning, the skin pass's vertex throughput
-(over the vertices it skinned, each person at its level of detail), and in the same run the
-numpy reference skinning and a dense SMPL-style LBS in PyTorch (every vertex blends all J
-joint matrices through a dense (V, J) weight matrix, the formulation of smplx's `lbs`;
-optional — torch need not be installed) on the same template, plus the largest distance
-between the GPU's vertices and the numpy reference's.
+`run_bench(template, sizes)`, per crowd size N: the time of each pass, the wall time of a
+whole frame (pose, cull, skin, draw, finish), the people the cull pass kept for skinning,
+the skin pass's vertex throughput (over the vertices it skinned, each person at its level of
+detail), and in the same run the numpy reference skinning and a dense SMPL-style LBS in
+PyTorch (every vertex blends all J joint matrices through a dense (V, J) weight matrix, the
+formulation of smplx's `lbs`; optional — torch need not be installed) on the same template,
+plus the largest distance between the GPU's vertices and the numpy reference's.
+
+`run_scene_bench(scene, modes)`: a scene file's frames (its people, layout and camera), per
+frame and per mode ("on": cull first, each person at its level of detail; "off": everyone
+skinned at level 0 before culling, the old path kept as the baseline): people, people in view
+per level, vertices skinned, pose / cull / skin / draw times and the frame's time; every mode
+after the first against it: the ratio of their best frames, the pictures' mean absolute
+difference.
 
 Pass times are GL timer queries (GL_TIME_ELAPSED) on a hardware driver. llvmpipe runs compute
 dispatches lazily, so its timer queries credit one pass's work to a later one; there each pass
@@ -115,7 +123,7 @@ def run_bench(template: Template, sizes: list[int], size: tuple[int, int] = (640
 
     ctx = context.headless()
     renderer = context.renderer_name(ctx)
-    lazy = "llvmpipe" in renderer or "softpipe" in renderer
+    lazy = context.is_software(ctx)
     baked = bake_clips(template, ["walk"] if "walk" in [c.name for c in template.clips]
                        else None)
     rng = np.random.default_rng(seed)
@@ -199,3 +207,144 @@ def run_bench(template: Template, sizes: list[int], size: tuple[int, int] = (640
             "timing": "glFinish-bracketed wall clock per pass" if lazy else "GL timer queries",
             "skin_pass": "deform and skin" if bodies else "skin only",
             "runs": [asdict(r) for r in runs]}
+
+
+@dataclass
+class Mode:
+    """One way of drawing a scene's frames: cull before skinning (`compact`), levels of detail
+    (`use_lod`, a level used once its error is under `error_pixels` on screen), MSAA
+    `samples` (None: what `context.frame_samples` picks)."""
+
+    name: str
+    compact: bool = True
+    use_lod: bool = True
+    error_pixels: float | None = None
+    samples: int | None = None
+
+
+LOD_MODES = {"on": Mode("on"), "off": Mode("off", compact=False, use_lod=False)}
+
+
+@dataclass
+class SceneFrame:
+    """One frame of a scene in one mode: times in ms, counts over every pipeline."""
+
+    mode: str
+    frame: int
+    time_s: float
+    people: int
+    in_view: int
+    per_level: list[int]
+    vertices_skinned: int
+    pose_ms: float
+    cull_ms: float
+    skin_ms: float
+    draw_ms: float
+    frame_ms: float
+
+
+def _timed(ctx, lazy: bool, query, run) -> float:
+    """ms of `run()`: a timer query on a GPU, glFinish brackets on a lazy software driver."""
+    if not lazy:
+        with query:
+            run()
+        return query.elapsed / 1e6
+    ctx.finish()
+    t0 = time.perf_counter()
+    run()
+    ctx.finish()
+    return (time.perf_counter() - t0) * 1000
+
+
+def run_scene_bench(scene, modes: list[Mode], size: tuple[int, int] = (1280, 720),
+                    frames: int = 3, start: float = 4.0, instances: int | None = None,
+                    log=print) -> dict:
+    """Render `frames` frames (1/30 s apart from `start`, after one warm-up frame) of a scene
+    file in each of `modes`, all on one context and one population. Returns the JSON-able
+    report, and under "pictures" each mode's first timed frame ((H, W, 3) uint8); modes after
+    the first are compared with it (best-frame ratio, pictures' mean absolute difference)."""
+    from ..exchange import gltf_io
+    from ..gpu import context
+    from ..gpu.passes import draw_people, frame_targets, pipelines_for
+    from ..scene.files import load_scene
+    from ..scene.people import build_groups, scene_camera
+    from ..view import lod
+
+    ctx = context.headless()
+    lazy = context.is_software(ctx)
+    _, why = context.frame_samples(ctx)
+    sc = load_scene(scene)
+    templates = {sex: gltf_io.load(path) for sex, path in sc.templates.items()}
+    t0 = time.perf_counter()
+    pipelines = pipelines_for(build_groups(sc, templates, instances, log=log), ctx)
+    people = sum(p.count for p in pipelines)
+    log(f"{scene}: {people} people, set up in {time.perf_counter() - t0:.1f} s; {why}")
+    cam = scene_camera(sc, *size)
+    levels = max(len(p.levels.count) for p in pipelines)
+    queries = [ctx.query(time=True) for _ in range(4)]
+    rows: list[SceneFrame] = []
+    pictures = {}
+    try:
+        for mode in modes:
+            fbo, resolve = frame_targets(ctx, *size, samples=mode.samples)
+            for p in pipelines:
+                p.compact, p.use_lod = mode.compact, mode.use_lod
+                p.switch = lod.switch_pixels(p.levels, p.radius, lod.ERROR_PIXELS
+                                             if mode.error_pixels is None else mode.error_pixels)
+            for f in range(frames + 1):   # frame 0 warms shaders, buffers and levels up
+                t = start + max(f - 1, 0) / 30
+
+                def frame(t=t, fbo=fbo, resolve=resolve):
+                    for p in pipelines:
+                        p.pose(t)
+                        p.cull(cam)
+                        p.skin()
+                    draw_people(pipelines, cam, fbo)
+                    ctx.copy_framebuffer(resolve, fbo)
+
+                ms = _timed(ctx, True, None, frame)
+                if f == 0:
+                    continue
+                if f == 1:
+                    raw = resolve.read(components=3, alignment=1)
+                    pictures[mode.name] = np.frombuffer(raw, np.uint8).reshape(
+                        size[1], size[0], 3)[::-1].copy()
+                # Each pass again, alone (their inputs unchanged, so the same work).
+                passes = [lambda t=t: [p.pose(t) for p in pipelines],
+                          lambda: [p.cull(cam) for p in pipelines],
+                          lambda: [p.skin() for p in pipelines],
+                          lambda fbo=fbo: draw_people(pipelines, cam, fbo)]
+                pose, cull, skin, draw = (_timed(ctx, lazy, q, run)
+                                          for q, run in zip(queries, passes, strict=True))
+                lv = np.concatenate([p.level_of()[p.visible()] for p in pipelines])
+                verts = sum(int(sum(p.levels.vertices[k].size
+                                    for k in p.level_of()[p.skinned()])) for p in pipelines)
+                row = SceneFrame(mode=mode.name, frame=f - 1, time_s=t, people=people,
+                                 in_view=int(lv.size),
+                                 per_level=np.bincount(lv, minlength=levels).tolist(),
+                                 vertices_skinned=verts, pose_ms=pose, cull_ms=cull,
+                                 skin_ms=skin, draw_ms=draw, frame_ms=ms)
+                rows.append(row)
+                log(f"  {mode.name} frame {row.frame}: {ms:9.1f} ms (pose {pose:.1f}, "
+                    f"cull {cull:.1f}, skin {skin:.1f}, draw {draw:.1f}); {row.in_view} in "
+                    f"view, per level {row.per_level}; {verts / 1e6:.2f} M vertices skinned")
+    finally:
+        for p in pipelines:
+            p.release()
+    best = {m.name: min(r.frame_ms for r in rows if r.mode == m.name) for m in modes}
+    first = modes[0].name
+    against = {}
+    for m in modes[1:]:
+        diff = np.abs(pictures[m.name].astype(float) - pictures[first].astype(float))
+        against[m.name] = {"speedup": best[first] / best[m.name],
+                           "mean_abs_difference": float(diff.mean())}
+        log(f"{m.name}: {against[m.name]['speedup']:.1f}x faster a frame than {first} (best "
+            f"of {frames}); pictures {against[m.name]['mean_abs_difference']:.2f} grey "
+            "levels apart")
+    return {"scene": str(scene), "renderer": context.renderer_name(ctx), "size": list(size),
+            "antialiasing": why,
+            "timing": ("frame: glFinish-bracketed wall clock; passes: each alone, "
+                       + ("glFinish-bracketed" if lazy else "GL timer queries")),
+            "modes": [asdict(m) for m in modes], "best_frame_ms": best,
+            "against_" + first: against, "frames": [asdict(r) for r in rows],
+            "pictures": pictures}

@@ -249,10 +249,37 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from ..exchange.resources import default_template_path
     from .bench import run_bench
 
-    tpl = gltf_io.load(args.template or default_template_path("female"))
     log = (lambda *a, **k: print(*a, file=sys.stderr, **k)) if args.json else print
-    report = run_bench(tpl, args.instances, size=args.size or (640, 360), frames=args.frames,
+    if args.scene is not None:
+        return _bench_scene(args, log)
+    tpl = gltf_io.load(args.template or default_template_path("female"))
+    report = run_bench(tpl, args.instances or [100, 1000, 5000],
+                       size=args.size or (640, 360), frames=args.frames,
                        bodies=not args.skin_only, log=log)
+    if args.json:
+        print(json.dumps(report, indent=1))
+    return 0
+
+
+def _bench_scene(args: argparse.Namespace, log) -> int:
+    import json
+
+    from ..exchange.png import write_png
+    from .bench import LOD_MODES, run_scene_bench
+
+    if args.instances is not None and len(args.instances) != 1:
+        raise CrowdError(f"--instances: one head count with --scene, got {args.instances}")
+    if args.template is not None or args.skin_only:
+        raise CrowdError("--template and --skin-only are for the template bench, not --scene "
+                         "(the scene names its templates and gives everyone a body)")
+    modes = [LOD_MODES[m] for m in (["off", "on"] if args.lod == "both" else [args.lod])]
+    report = run_scene_bench(args.scene, modes, size=args.size or (1280, 720),
+                             frames=args.frames, start=args.time,
+                             instances=args.instances[0] if args.instances else None, log=log)
+    pictures = report.pop("pictures")
+    if args.out is not None:
+        for name, rgb in pictures.items():
+            log(f"wrote {write_png(Path(args.out) / f'lod_{name}.png', rgb)}")
     if args.json:
         print(json.dumps(report, indent=1))
     return 0
@@ -342,8 +369,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_sample)
 
     p = sub.add_parser("bench", help="time the GPU passes beside the CPU references")
-    p.add_argument("--instances", type=_counts, default=[100, 1000, 5000],
-                   help="comma-separated crowd sizes (default 100,1000,5000)")
+    p.add_argument("--instances", type=_counts,
+                   help="comma-separated crowd sizes (default 100,1000,5000); with --scene, "
+                        "the scene's head count instead of its own")
+    p.add_argument("--scene", help="time a scene file's frames instead (its people, layout "
+                                   "and camera; default size 1280x720)")
+    p.add_argument("--lod", choices=["on", "off", "both"], default="on",
+                   help="with --scene: levels of detail and culling before skinning (on), "
+                        "the old path, everyone skinned at level 0 (off), or both side by "
+                        "side (default on)")
+    p.add_argument("--time", type=_seconds, default=4.0,
+                   help="with --scene: scene time of the first frame, s (default 4)")
+    p.add_argument("--out", help="with --scene: folder for each mode's first frame as PNG")
     p.add_argument("--template", help="template .glb (default: the female mannequin)")
     p.add_argument("--size", type=_size, help="framebuffer WIDTHxHEIGHT (default 640x360)")
     p.add_argument("--frames", type=_natural(1), default=3, help="timed frames per size")

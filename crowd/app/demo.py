@@ -21,10 +21,24 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CrowdError
+from ..view import lod
 from ..view.camera import Camera, look_at, perspective
 
-SOFTWARE_VERTEX_BUDGET = 400_000  # skinned vertices per frame that keep llvmpipe interactive
+FRAME_BUDGET_MS = 250.0  # a software renderer's demo frame: about 4 frames a second
+PROBE_PEOPLE = 100       # the first head count timed against that budget
+PROBE_GROWTH = 8.0       # the most one probe multiplies the last one's head count by
+PROBES = 4               # probes at most (each builds a population and times frames)
+PROBE_FRAMES = 2         # timed frames per probe, after a warm-up
+# On a software rasteriser, levels of detail switch once their error is under 2 px on screen
+# (0.6 px elsewhere, crowd.view.lod.ERROR_PIXELS): frames without antialiasing have edges a
+# pixel off anyway. 300 people at 1280x720 then take 236 ms a frame instead of 1.37 s, their
+# picture 0.85 grey levels from the 0.6 px one on average (benchmarks/RESULTS.md).
+SOFTWARE_ERROR_PIXELS = 2.0
 SPEEDS = (0.0625, 0.125, 0.25, 0.5, 1.0, 1.5, 2.0, 4.0)
+
+
+def _quiet(*args, **kwargs) -> None:
+    """A log that says nothing (the budget's probe populations)."""
 
 
 def has_display() -> bool:
@@ -102,6 +116,7 @@ class CrowdView:
     def __init__(self, ctx, scene_path: Path, instances: int | None, seed: int | None,
                  size: tuple[int, int], log=print):
         from ..exchange import gltf_io
+        from ..gpu.context import frame_samples, is_software
         from ..scene.files import load_scene
 
         self.ctx = ctx
@@ -109,48 +124,91 @@ class CrowdView:
         self.scene = load_scene(scene_path)
         self.templates = {sex: gltf_io.load(p) for sex, p in self.scene.templates.items()}
         self.state = DemoState(seed=self.scene.seed if seed is None else seed)
-        self.count = self._crowd_size(instances)
-        self.orbit = OrbitCamera.looking(self.scene.camera.eye, self.scene.camera.target,
-                                         self.scene.camera.fov)
         self.size = size
         self.pipelines = []
         self.groups = []
-        self.populate()
-        if self.count < self.scene.count:
-            # A cut-down crowd stands round the target: come close enough to see it.
-            from ..scene.people import ground_positions
+        self.log(frame_samples(ctx)[1])
+        self.error_pixels = SOFTWARE_ERROR_PIXELS if is_software(ctx) else lod.ERROR_PIXELS
+        if is_software(ctx):
+            self.log(f"levels of detail switch at {self.error_pixels:g} px of error on screen "
+                     f"({lod.ERROR_PIXELS:g} px on a GPU)")
+        if instances is not None or not is_software(ctx):
+            self.count = self.scene.count if instances is None else instances
+            self.populate()
+        else:
+            self.count = self._fit_budget()
 
+    def _fit_budget(self) -> int:
+        """A software renderer's crowd: the most people (up to the scene's) whose frame,
+        measured here at this size and camera, fits FRAME_BUDGET_MS. Frame time grows about
+        linearly with the people shown, so each probe scales the last one's head count by
+        budget / time (by at most PROBE_GROWTH); the largest that fitted is kept."""
+        from ..gpu.context import renderer_name
+
+        budget, total = FRAME_BUDGET_MS, self.scene.count
+        n, tried = min(PROBE_PEOPLE, total), {}
+        for _ in range(PROBES):
+            self.count = n
+            self.populate(log=_quiet)
+            tried[n] = self._frame_ms()
+            nxt = max(1, min(total, int(n * min(PROBE_GROWTH, 0.95 * budget / tried[n]))))
+            if (tried[n] <= budget and n == total) or abs(nxt - n) <= 0.1 * n or nxt in tried:
+                break
+            n = nxt
+        under = [k for k, ms in tried.items() if ms <= budget]
+        best = max(under) if under else min(tried)
+        if best != self.count:
+            self.count = best
+            self.populate(log=_quiet)
+        probes = ", ".join(f"{k} people {ms:.0f} ms" for k, ms in tried.items())
+        self.log(f"{renderer_name(self.ctx)} is a software renderer: showing {best} of the "
+                 f"scene's {total} people, the most whose frame measured under "
+                 f"{budget:.0f} ms (about {1000 / budget:.0f} frames a second) at "
+                 f"{self.size[0]}x{self.size[1]} ({probes}; --instances N to choose)")
+        return best
+
+    def _frame_ms(self) -> float:
+        """The best of PROBE_FRAMES frames' wall time (ms) after a warm-up, offscreen."""
+        from ..gpu.passes import draw_frame, frame_targets
+
+        fbo, _ = frame_targets(self.ctx, *self.size)
+        best = math.inf
+        for f in range(PROBE_FRAMES + 1):
+            self.ctx.finish()
+            t0 = _time.perf_counter()
+            draw_frame(self.pipelines, self.state.time + f / 30, self.camera(), fbo)
+            self.ctx.finish()
+            if f:
+                best = min(best, (_time.perf_counter() - t0) * 1000)
+        return best
+
+    def _frame_camera(self) -> None:
+        """The scene's camera, brought close enough to see a cut-down crowd standing round
+        its target."""
+        from ..scene.people import ground_positions
+
+        self.orbit = OrbitCamera.looking(self.scene.camera.eye, self.scene.camera.target,
+                                         self.scene.camera.fov)
+        if self.count < self.scene.count:
             spread = max(float(np.linalg.norm(ground_positions(g)[:, [0, 2]]
                                               - self.orbit.target[[0, 2]], axis=1).max())
                          for g in self.groups)
             self.orbit.distance = min(self.orbit.distance, max(6.0, 2.2 * spread + 3.0))
 
-    def _crowd_size(self, instances: int | None) -> int:
-        from ..gpu.context import renderer_name
-
-        if instances is not None:
-            return instances
-        renderer = renderer_name(self.ctx)
-        if "llvmpipe" in renderer or "softpipe" in renderer:
-            verts = max(t.num_vertices for t in self.templates.values())
-            n = max(1, min(self.scene.count, SOFTWARE_VERTEX_BUDGET // verts))
-            if n < self.scene.count:
-                self.log(f"{renderer} is a software renderer: showing {n} of the scene's "
-                         f"{self.scene.count} people to stay interactive (--instances N to "
-                         "choose)")
-            return n
-        return self.scene.count
-
-    def populate(self) -> None:
-        """(Re)build every person from the current seed."""
+    def populate(self, log=None) -> None:
+        """(Re)build every person from the current seed, and frame them."""
         from ..gpu.passes import pipelines_for
         from ..scene.people import build_groups
 
         for p in self.pipelines:
             p.release()
         self.scene.seed = self.state.seed
-        self.groups = build_groups(self.scene, self.templates, self.count, log=self.log)
+        self.groups = build_groups(self.scene, self.templates, self.count,
+                                   log=self.log if log is None else log)
         self.pipelines = pipelines_for(self.groups, ctx=self.ctx)
+        for p in self.pipelines:
+            p.switch = lod.switch_pixels(p.levels, p.radius, self.error_pixels)
+        self._frame_camera()
 
     def camera(self) -> Camera:
         return self.orbit.camera(*self.size)
@@ -259,7 +317,7 @@ class Window:
         glfw.window_hint(glfw.CONTEXT_VERSION_MINOR, 3)
         glfw.window_hint(glfw.OPENGL_PROFILE, glfw.OPENGL_CORE_PROFILE)
         glfw.window_hint(glfw.OPENGL_FORWARD_COMPAT, True)
-        glfw.window_hint(glfw.SAMPLES, 4)
+        glfw.window_hint(glfw.SAMPLES, 0)  # frames are drawn offscreen, then blitted
         self.win = glfw.create_window(size[0], size[1], "crowd", None, None)
         if not self.win:
             glfw.terminate()
@@ -335,6 +393,15 @@ class Window:
         fw, fh = self.view.size
         print(describe_pick(self.view, x * fw / max(w, 1), y * fh / max(h, 1)))
 
+    def present(self) -> None:
+        """Draw the frame into its own target (MSAA as `context.frame_samples` chose) and
+        copy it to the window's back buffer."""
+        from ..gpu.passes import frame_targets
+
+        fbo, _ = frame_targets(self.ctx, *self.view.size)
+        self.view.frame(fbo)
+        self.ctx.copy_framebuffer(self.ctx.screen, fbo)
+
     def read_rgb(self) -> np.ndarray:
         fw, fh = self.view.size
         raw = self.ctx.screen.read(viewport=(0, 0, fw, fh), components=3, alignment=1)
@@ -354,9 +421,7 @@ class Window:
         last = _time.perf_counter()
         frame_ms = 0.0
         while not g.window_should_close(self.win) and not self.view.state.quit:
-            self.ctx.screen.use()
-            self.ctx.viewport = (0, 0, *self.view.size)
-            self.view.frame(self.ctx.screen)
+            self.present()
             done += 1
             if frames is not None and done >= frames and screenshot is not None:
                 self.screenshot(screenshot)  # before the swap: the back buffer holds the frame

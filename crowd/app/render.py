@@ -68,11 +68,12 @@ def render_template(template: str | Path | None = None, clip: str | None = None,
 
 
 def render_scene(scene: str | Path, instances: int | None = None, time: float = 0.0,
-                 size: tuple[int, int] = (1280, 720), out: str | Path = "out/crowd.png"
-                 ) -> tuple[Path, int]:
+                 size: tuple[int, int] = (1280, 720), out: str | Path = "out/crowd.png",
+                 log=print) -> tuple[Path, int]:
     """Render a scene's crowd at `time` on the GPU passes; returns (PNG path, people drawn)."""
     from ..exchange import gltf_io
     from ..exchange.png import write_png
+    from ..gpu import context
     from ..gpu.passes import pipelines_for, render_frame
     from ..scene.files import load_scene
     from ..scene.people import build_groups, scene_camera
@@ -80,6 +81,7 @@ def render_scene(scene: str | Path, instances: int | None = None, time: float = 
     sc = load_scene(scene)
     templates = {sex: gltf_io.load(path) for sex, path in sc.templates.items()}
     pipelines = pipelines_for(build_groups(sc, templates, instances))
+    log(context.frame_samples(pipelines[0].ctx)[1])
     cam = scene_camera(sc, *size)
     rgb = render_frame(pipelines, time, cam)
     drawn = int(sum(p.visible().sum() for p in pipelines))

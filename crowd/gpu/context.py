@@ -14,6 +14,7 @@ import moderngl
 from ..errors import CrowdError
 
 GL_REQUIRE = 430  # compute shaders and shader storage buffers
+GPU_SAMPLES = 4   # MSAA samples of a crowd frame on a hardware driver
 
 
 class GLUnavailable(CrowdError, RuntimeError):
@@ -36,6 +37,24 @@ def headless() -> moderngl.Context:
 def renderer_name(ctx: moderngl.Context) -> str:
     """'llvmpipe (LLVM 15.0.6, 256 bits)' or the GPU's name."""
     return str(ctx.info["GL_RENDERER"])
+
+
+def is_software(ctx: moderngl.Context) -> bool:
+    """True on Mesa's CPU rasterisers (llvmpipe, softpipe)."""
+    name = renderer_name(ctx)
+    return "llvmpipe" in name or "softpipe" in name
+
+
+def frame_samples(ctx: moderngl.Context) -> tuple[int, str]:
+    """MSAA samples for a crowd frame on this context, and a sentence saying why.
+
+    A software rasteriser shades and stores every sample: on llvmpipe 4x MSAA made the
+    plaza's draw 2.6x slower (2.97 s against 1.16 s at 1280x720, benchmarks/RESULTS.md), so
+    there frames are drawn with one sample and no post filter; a GPU keeps 4x MSAA."""
+    if is_software(ctx):
+        return 0, (f"{renderer_name(ctx)} is a software rasteriser: frames drawn without "
+                   "MSAA (4x MSAA costs it 2.6x the draw)")
+    return GPU_SAMPLES, f"{renderer_name(ctx)}: frames drawn with {GPU_SAMPLES}x MSAA"
 
 
 def max_storage_block_bytes(ctx: moderngl.Context) -> int:

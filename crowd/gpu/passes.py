@@ -26,7 +26,7 @@ from ..transforms import to_gl
 from ..view import culling, lod
 from ..view.camera import Camera
 from . import context, layout, shaders
-from .offscreen import BACKGROUND, SAMPLES
+from .offscreen import BACKGROUND
 
 SKIN_PEOPLE = 8   # people per skin.comp invocation: its vertex's data is read once for them
 MAX_GROUPS = 65535  # GL's guaranteed minimum of GL_MAX_COMPUTE_WORK_GROUP_COUNT per axis
@@ -34,7 +34,11 @@ MAX_GROUPS = 65535  # GL's guaranteed minimum of GL_MAX_COMPUTE_WORK_GROUP_COUNT
 # does not report it), so 256-aligned range offsets are valid on every driver.
 SSBO_OFFSET_ALIGN = 256
 LOD_MAX = 4  # levels of detail the cull pass can choose from
-
+# The most people of one pipeline skinned at level 0 and at level 1 at once (coarser levels
+# have room for everyone). A level-0 person's sphere spans at least ~290 px at 1920x1080, so
+# no frame shows 2,048 of them; the caps bound the skinned output of a large crowd (100,000
+# people: 4 GiB a buffer instead of 48). Someone past a full level takes the next one.
+LEVEL_PEOPLE = (2048, 16384)
 
 
 @dataclass
@@ -43,6 +47,8 @@ class Chunk:
 
     start: int
     count: int
+    slots: tuple[int, ...] = ()      # people it may skin at each level at once
+    out_base: tuple[int, ...] = ()   # first output entry of its slots at each level
 
 
 class CrowdGPU:
@@ -60,10 +66,12 @@ class CrowdGPU:
 
     def __init__(self, template: Template, baked: BakedClips,
                  ctx: moderngl.Context | None = None, max_block_bytes: int | None = None,
-                 model=None):
+                 model=None, level_people: tuple[int, ...] = LEVEL_PEOPLE):
         """model : a crowd.sizing.body.BodyModel of the template, to give every person its own body
         (set_crowd then takes each person's adapted skeleton and coefficient row); None
-        draws everyone with the template's body."""
+        draws everyone with the template's body.
+        level_people : the most people skinned at once at each of the finest levels
+        (LEVEL_PEOPLE); the others have room for everyone."""
         self.ctx = ctx or context.headless()
         self.model = model
         self.template = template
@@ -72,6 +80,9 @@ class CrowdGPU:
         self.num_joints = template.num_joints
         self.num_nodes = template.num_nodes
         self.max_block = max_block_bytes or context.max_storage_block_bytes(self.ctx)
+        self.level_people = tuple(int(x) for x in level_people)
+        if any(x < 1 for x in self.level_people):
+            raise ValueError(f"level_people must be positive, got {level_people}")
         self.align = SSBO_OFFSET_ALIGN
         self.root_joint = culling.root_joint(template)
         self.root_bind = culling.bind_joint_positions(template)[self.root_joint]
@@ -82,7 +93,7 @@ class CrowdGPU:
             raise ValueError(f"{template.name}: {len(self.levels.count)} levels of detail, "
                              f"the cull pass chooses from at most {LOD_MAX}")
         # Output entries per person at each level, padded so every range starts aligned; a
-        # chunk's output holds each level's slots in turn, room for all its people in each.
+        # chunk's output holds each level's slots in turn (`Chunk.slots` of them).
         per = self.align // math.gcd(self.align, 16)
         self.strides = [-(-v.size // per) * per for v in self.levels.vertices]
         self.stride = self.strides[0]
@@ -160,8 +171,6 @@ class CrowdGPU:
     def _per_person_bytes(self) -> dict[str, int]:
         return {"INSTANCES": layout.INSTANCE.dtype.itemsize,
                 "PALETTE": layout.VEC4_BYTES * layout.PALETTE_ROWS * self.num_joints,
-                "OUT_POSITIONS": layout.VEC4_BYTES * sum(self.strides),
-                "OUT_NORMALS": layout.VEC4_BYTES * sum(self.strides),
                 "COMMANDS": layout.DRAW_COMMAND.dtype.itemsize,
                 "SKIN_LIST": layout.FLOAT_BYTES * len(self.strides),
                 "LAST_LEVELS": layout.FLOAT_BYTES,
@@ -170,11 +179,22 @@ class CrowdGPU:
                     "BODY_INVERSE_BIND": layout.MAT4_BYTES * self.num_joints}
                    if self.model is not None else {})}
 
+    def level_share(self) -> list[float]:
+        """The share of the people that may be skinned at each level at once (the coarsest:
+        everyone)."""
+        n, last = max(self.count, 1), len(self.strides) - 1
+        return [min(1.0, self.level_people[k] / n) if k < min(len(self.level_people), last)
+                else 1.0 for k in range(len(self.strides))]
+
     def chunks(self) -> list[Chunk]:
-        """Split the people so every per-person range of a chunk fits a storage block and
-        starts at an aligned offset."""
+        """Split the people so every per-person range of a chunk, and each level's slots of
+        its output, fit a storage block, every range starting at an aligned offset."""
         per = self._per_person_bytes()
         size = min(self.max_block // b for b in per.values())
+        share = self.level_share()
+        for k, stride in enumerate(self.strides):   # ceil(share * size) slots of stride
+            size = min(size, int((self.max_block // (layout.VEC4_BYTES * stride) - 1)
+                                 / share[k]))
         size = min(size, MAX_GROUPS)  # the pose and cull passes run one invocation per person
         # Chunk starts must be aligned in every per-person buffer.
         step = 1
@@ -182,7 +202,21 @@ class CrowdGPU:
             need = self.align // math.gcd(self.align, b)
             step = step * need // math.gcd(step, need)
         size = max(step, size // step * step)
-        return [Chunk(s, min(size, self.count - s)) for s in range(0, self.count, size)]
+        out, base = [], 0
+        for s in range(0, self.count, size):
+            count = min(size, self.count - s)
+            slots = tuple(min(count, math.ceil(share[k] * count))
+                          for k in range(len(self.strides)))
+            starts = tuple(base + sum(slots[j] * self.strides[j] for j in range(k))
+                           for k in range(len(self.strides)))
+            base += sum(c * st for c, st in zip(slots, self.strides, strict=True))
+            out.append(Chunk(s, count, slots, starts))
+        return out
+
+    def output_entries(self) -> int:
+        """vec4 entries of each output buffer (positions, normals): every chunk's slots."""
+        return sum(sum(c * st for c, st in zip(ch.slots, self.strides, strict=True))
+                   for ch in self.chunks())
 
     def set_crowd(self, crowd: Crowd, colors: np.ndarray | None = None,
                   coefficients: np.ndarray | None = None) -> None:
@@ -213,8 +247,9 @@ class CrowdGPU:
         self.instances = self.ctx.buffer(inst.tobytes())
         # Cleared on creation: uninitialised GPU memory must never be read back.
         self.palette = self.ctx.buffer(reserve=max(per["PALETTE"] * n, 16))
-        self.out_positions = self.ctx.buffer(reserve=max(per["OUT_POSITIONS"] * n, 16))
-        self.out_normals = self.ctx.buffer(reserve=max(per["OUT_NORMALS"] * n, 16))
+        out = max(layout.VEC4_BYTES * self.output_entries(), 16)
+        self.out_positions = self.ctx.buffer(reserve=out)
+        self.out_normals = self.ctx.buffer(reserve=out)
         self.commands = self.ctx.buffer(reserve=max(per["COMMANDS"] * n, 16))
         self.skin_list = self.ctx.buffer(reserve=max(per["SKIN_LIST"] * n, 16))
         self.last_levels = self.ctx.buffer(reserve=max(per["LAST_LEVELS"] * n, 16))
@@ -250,21 +285,17 @@ class CrowdGPU:
         for name in names:
             self._static[name].bind_to_storage_buffer(layout.BINDINGS[name])
 
-    def _output_base(self, chunk: Chunk, level: int) -> int:
-        """The first output entry of a chunk's slots at `level`."""
-        return chunk.start * sum(self.strides) + chunk.count * sum(self.strides[:level])
-
     def _bind_output(self, chunk: Chunk, level: int) -> None:
         for buf, name in ((self.out_positions, "OUT_POSITIONS"),
                           (self.out_normals, "OUT_NORMALS")):
             buf.bind_to_storage_buffer(layout.BINDINGS[name],
-                                       offset=self._output_base(chunk, level) * layout.VEC4_BYTES,
-                                       size=chunk.count * self.strides[level] * layout.VEC4_BYTES)
+                                       offset=chunk.out_base[level] * layout.VEC4_BYTES,
+                                       size=chunk.slots[level] * self.strides[level]
+                                       * layout.VEC4_BYTES)
 
     def _bind_chunk(self, chunk: Chunk, *names: str) -> None:
         per = self._per_person_bytes()
         bufs = {"INSTANCES": self.instances, "PALETTE": self.palette,
-                "OUT_POSITIONS": self.out_positions, "OUT_NORMALS": self.out_normals,
                 "COMMANDS": self.commands, "SKIN_LIST": self.skin_list,
                 "LAST_LEVELS": self.last_levels, **self._bodies}
         for name in names:
@@ -321,6 +352,11 @@ class CrowdGPU:
         prog = self.cull_prog
         keep_all = camera is None or not self.compact
         chunks = self.chunks()
+        if (keep_all or not self.use_lod) and any(c.slots[0] < c.count for c in chunks):
+            raise ValueError(
+                f"{self.template.name}: skinning {'everyone' if keep_all else 'everyone in view'}"
+                f" at level 0 needs room for {self.count} people there; this pipeline holds "
+                f"{self.level_people[0]} (level_people)")
         batch = layout.SKIN_BATCH.zeros((max(len(chunks), 1), LOD_MAX))
         sizes = [v.size for v in self.levels.vertices]
         batch["dispatch"][:, :len(sizes), 0] = -(-np.array(sizes) // layout.SKIN_GROUP)
@@ -357,8 +393,8 @@ class CrowdGPU:
             prog["u_count"].value = chunk.count
             prog["u_first"].value = chunk.start
             prog["u_chunk"].value = c
-            prog["u_output_base"].value = tuple(
-                self._output_base(chunk, k) for k in range(len(self.strides))) + (0,) * pad
+            prog["u_output_base"].value = chunk.out_base + (0,) * pad
+            prog["u_lod_slots"].value = chunk.slots + (0,) * pad
             prog.run(group_x=-(-chunk.count // layout.POSE_GROUP))
         self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT
                                 | moderngl.COMMAND_BARRIER_BIT)
@@ -663,11 +699,13 @@ def render_frame(pipelines: list[CrowdGPU], time: float, camera: Camera,
 
 
 @functools.lru_cache(maxsize=4)
-def frame_targets(ctx: moderngl.Context, w: int, h: int
+def frame_targets(ctx: moderngl.Context, w: int, h: int, samples: int | None = None
                   ) -> tuple[moderngl.Framebuffer, moderngl.Framebuffer]:
-    """The multisampled frame a crowd is drawn into and the plain one it resolves to, w x h,
-    cached per size."""
+    """The frame a crowd is drawn into (multisampled on a GPU: `samples`, by default what
+    `context.frame_samples` picks) and the plain one it resolves to, w x h, cached."""
+    if samples is None:
+        samples, _ = context.frame_samples(ctx)
     # Kept alive, as in offscreen.py: releasing a bound framebuffer trips the next one.
-    ms = ctx.framebuffer([ctx.renderbuffer((w, h), 4, samples=SAMPLES)],
-                         ctx.depth_renderbuffer((w, h), samples=SAMPLES))
+    ms = ctx.framebuffer([ctx.renderbuffer((w, h), 4, samples=samples)],
+                         ctx.depth_renderbuffer((w, h), samples=samples))
     return ms, ctx.framebuffer([ctx.renderbuffer((w, h), 4)])

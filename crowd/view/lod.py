@@ -3,7 +3,8 @@ vertices, and the on-screen size at which a person switches to each.
 
 Entry points: `build_levels(template)` -> Levels (`levels_for`: the same, once per template
 and process); `choose_level(sphere_pixels, thresholds)` (the numpy twin of the choice in
-`shaders/cull.comp`); `switch_pixels(levels, radius)`.
+`shaders/cull.comp`); `level_counts(wanted, slots)` (its twin of a full level sending people
+on to the next); `switch_pixels(levels, radius)`.
 
 A level is made once per template by quadric edge-collapse simplification
 (fast-simplification, of the welded mesh, so UV seams do not hold edges open) and keeps, of each
@@ -212,3 +213,18 @@ def choose_level(sphere_pixels: np.ndarray, thresholds: tuple[float, ...],
         finer += sphere_pixels < t * (1.0 + band)
     last = np.zeros(sphere_pixels.shape, np.int64) if last is None else last
     return np.clip(last, coarser, finer)
+
+
+def level_counts(wanted: np.ndarray, slots: tuple[int, ...]) -> np.ndarray:
+    """How many people each level draws when `wanted` (K,) want it and it has `slots` (K,)
+    places: a full level sends the rest on to the next, coarser one (the coarsest has room
+    for all), as the cull pass does (`shaders/cull.comp`). Which people move on is the GPU's
+    order; how many is not."""
+    out = np.zeros(len(wanted), np.int64)
+    carry = 0
+    for k, (w, s) in enumerate(zip(wanted, slots, strict=True)):
+        out[k] = min(int(w) + carry, int(s))
+        carry = int(w) + carry - out[k]
+    if carry:
+        raise ValueError(f"{carry} people found no slot: the coarsest level needs room for all")
+    return out
