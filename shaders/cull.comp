@@ -26,7 +26,8 @@ layout(std430, binding = BINDING_COMMANDS) writeonly buffer Commands { DrawComma
 // Per chunk person slot -> the person (relative to the chunk), in the order slots were taken.
 layout(std430, binding = BINDING_SKIN_LIST) writeonly buffer SkinList { uint skin_list[]; };
 // Each person's level of detail in the last frame: a level changes only once the size has
-// moved HYSTERESIS past the switch (no flicker for a size that wobbles about it).
+// moved HYSTERESIS past the switch (no flicker for a size that wobbles about it). NO_LEVEL
+// (none chosen yet, or the last frame skinned everyone at level 0): the size alone decides.
 layout(std430, binding = BINDING_LAST_LEVELS) buffer LastLevels { uint last_levels[]; };
 layout(std430, binding = BINDING_SKIN_BATCHES) coherent buffer SkinBatches {
     SkinBatch batches[];
@@ -65,11 +66,14 @@ void main() {
     float pixels = 2.0 * u_radius * u_pixels_per_radian / max(distance(c, u_eye), 1e-6);
     uint coarser = 0u;   // the level were the person getting smaller ...
     uint finer = 0u;     // ... and were they getting larger
+    uint sized = 0u;     // ... and with no last level to keep
     for (uint k = 0u; k + 1u < u_levels; ++k) {
         coarser += pixels < u_lod_pixels[k] * (1.0 - HYSTERESIS) ? 1u : 0u;
         finer += pixels < u_lod_pixels[k] * (1.0 + HYSTERESIS) ? 1u : 0u;
+        sized += pixels < u_lod_pixels[k] ? 1u : 0u;
     }
-    uint level = clamp(last_levels[i], coarser, finer);
+    uint last = last_levels[i];
+    uint level = last == NO_LEVEL ? sized : clamp(last, coarser, finer);
     uint person = u_first + i;
     int base = -1;
     if (u_keep_all) {
@@ -93,7 +97,8 @@ void main() {
         visible = base >= 0;
         level = min(level, u_levels - 1u);
     }
-    last_levels[i] = level;
+    // Level 0 for everyone (or one level in use) is no choice to keep.
+    last_levels[i] = u_keep_all || u_levels == 1u ? NO_LEVEL : level;
     commands[i] = DrawCommand(u_lod_count[level], visible ? 1u : 0u, u_lod_first[level], base,
                               person);
 }

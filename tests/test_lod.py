@@ -155,7 +155,7 @@ def test_a_full_level_sends_people_on_to_the_next_and_each_is_skinned_once(femal
     crowd = Crowd(clip=np.zeros(n, int), phase=np.linspace(0, 1, n), speed=np.ones(n),
                   position=np.stack([x, np.zeros(n), -np.abs(x) * 2], -1),
                   heading=np.zeros(n))
-    cam = Camera(look_at(np.array([0.0, 1.6, 5.0]), np.array([0.0, 1.0, -10.0])),
+    cam = Camera(look_at(np.array([0.0, 1.6, 3.5]), np.array([0.0, 1.0, -10.0])),
                  perspective(np.radians(60), 1.5, 0.1, 200.0), 480, 320)
     full = CrowdGPU(tpl, baked)
     capped = CrowdGPU(tpl, baked, level_people=(2, 3))
@@ -217,7 +217,7 @@ def test_a_size_that_wobbles_about_a_switch_keeps_its_level(female):
     at_switch = 2.0 * gpu.radius * ppr / gpu.switch[0]       # distance of the first switch
     last = None
     seen = []
-    for scale in (1.0, 0.96, 1.04, 0.97, 1.03, 1.15, 1.0, 0.96, 0.85, 1.0):
+    for scale in (0.97, 0.96, 1.04, 0.97, 1.03, 1.15, 1.0, 0.96, 0.85, 1.0):
         eye = centre + np.array([0.0, 0.0, at_switch * scale])
         cam = Camera(look_at(eye, centre), proj, 480, 320)
         gpu.cull(cam)

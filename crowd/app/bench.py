@@ -276,8 +276,12 @@ def run_scene_bench(scene, modes: list[Mode], size: tuple[int, int] = (1280, 720
     sc = load_scene(scene)
     templates = {sex: gltf_io.load(path) for sex, path in sc.templates.items()}
     t0 = time.perf_counter()
-    pipelines = pipelines_for(build_groups(sc, templates, instances, log=log), ctx)
-    people = sum(p.count for p in pipelines)
+    groups = build_groups(sc, templates, instances, log=log)
+    people = sum(len(g.crowd) for g in groups)
+    # A mode that skins everyone (or everyone in view) at level 0 needs room for them all.
+    full = any(not (m.compact and m.use_lod) for m in modes)
+    pipelines = pipelines_for(groups, ctx, **({"level_people": (people, people)} if full
+                                               else {}))
     log(f"{scene}: {people} people, set up in {time.perf_counter() - t0:.1f} s; {why}")
     cam = scene_camera(sc, *size)
     levels = max(len(p.levels.count) for p in pipelines)
@@ -291,6 +295,7 @@ def run_scene_bench(scene, modes: list[Mode], size: tuple[int, int] = (1280, 720
                 p.compact, p.use_lod = mode.compact, mode.use_lod
                 p.switch = lod.switch_pixels(p.levels, p.radius, lod.ERROR_PIXELS
                                              if mode.error_pixels is None else mode.error_pixels)
+                p.forget_levels()
             for f in range(frames + 1):   # frame 0 warms shaders, buffers and levels up
                 t = start + max(f - 1, 0) / 30
 

@@ -207,7 +207,7 @@ class CrowdView:
                                    log=self.log if log is None else log)
         self.pipelines = pipelines_for(self.groups, ctx=self.ctx)
         for p in self.pipelines:
-            p.switch = lod.switch_pixels(p.levels, p.radius, self.error_pixels)
+            p.switch = lod.switch_pixels(p.levels, p.radius, self.error_pixels)  # new people
         self._frame_camera()
 
     def camera(self) -> Camera:

@@ -35,10 +35,12 @@ MAX_GROUPS = 65535  # GL's guaranteed minimum of GL_MAX_COMPUTE_WORK_GROUP_COUNT
 SSBO_OFFSET_ALIGN = 256
 LOD_MAX = 4  # levels of detail the cull pass can choose from
 # The most people of one pipeline skinned at level 0 and at level 1 at once (coarser levels
-# have room for everyone). A level-0 person's sphere spans at least ~290 px at 1920x1080, so
-# no frame shows 2,048 of them; the caps bound the skinned output of a large crowd (100,000
-# people: 4 GiB a buffer instead of 48). Someone past a full level takes the next one.
-LEVEL_PEOPLE = (2048, 16384)
+# have room for everyone). At 1920x1080 a level-0 person stands at least ~140 px tall and a
+# level-1 one ~55 px, so a frame shows a few hundred and a few thousand of them at most; the
+# caps bound the skinned output of a large crowd (100,000 people of two templates: 12 GB of
+# output instead of 119). Someone past a full level takes the next one.
+LEVEL_PEOPLE = (1024, 8192)
+NO_LEVEL = 0xFFFFFFFF  # a person's last level before any was chosen: their size alone decides
 
 
 @dataclass
@@ -106,7 +108,7 @@ class CrowdGPU:
         self.pose_prog = shaders.compute(self.ctx, "pose.comp", defines)
         self.skin_prog = shaders.compute(self.ctx, "skin.comp", skin_defines)
         self.cull_prog = shaders.compute(self.ctx, "cull.comp", {
-            "LOD_MAX": LOD_MAX, "SKIN_PEOPLE": SKIN_PEOPLE,
+            "LOD_MAX": LOD_MAX, "SKIN_PEOPLE": SKIN_PEOPLE, "NO_LEVEL": f"{NO_LEVEL:#x}u",
             "HYSTERESIS": f"{lod.HYSTERESIS:.6f}"})
         self.draw_prog = shaders.program(self.ctx, "crowd.vert", "mesh.frag")
         self.use_lod = True
@@ -252,11 +254,11 @@ class CrowdGPU:
         self.out_normals = self.ctx.buffer(reserve=out)
         self.commands = self.ctx.buffer(reserve=max(per["COMMANDS"] * n, 16))
         self.skin_list = self.ctx.buffer(reserve=max(per["SKIN_LIST"] * n, 16))
-        self.last_levels = self.ctx.buffer(reserve=max(per["LAST_LEVELS"] * n, 16))
+        self.last_levels = self.ctx.buffer(np.full(max(n, 4), NO_LEVEL, np.uint32).tobytes())
         self.batches = self.ctx.buffer(reserve=layout.SKIN_BATCH.dtype.itemsize * LOD_MAX
                                        * max(len(self.chunks()), 1))
         for buf in (self.palette, self.out_positions, self.out_normals, self.commands,
-                    self.skin_list, self.batches, self.last_levels):
+                    self.skin_list, self.batches):
             buf.clear()
         self._culled = False
         self._people = [self.instances, self.palette, self.out_positions, self.out_normals,
@@ -399,6 +401,11 @@ class CrowdGPU:
         self.ctx.memory_barrier(moderngl.SHADER_STORAGE_BARRIER_BIT
                                 | moderngl.COMMAND_BARRIER_BIT)
         self._culled = True
+
+    def forget_levels(self) -> None:
+        """Let the next cull pass choose everyone's level by size alone (no hysteresis from
+        the last frame): after a change of switch sizes, say."""
+        self.last_levels.write(np.full(max(self.count, 4), NO_LEVEL, np.uint32).tobytes())
 
     def set_vertex_colors(self, colors: np.ndarray | None) -> None:
         """Colour every person per template vertex ((V, 3) linear RGB), or None for each
@@ -643,12 +650,13 @@ def _floor_vao(ctx: moderngl.Context, prog: moderngl.Program) -> moderngl.Vertex
     return ctx.vertex_array(prog, [])
 
 
-def pipelines_for(groups, ctx: moderngl.Context | None = None) -> list[CrowdGPU]:
+def pipelines_for(groups, ctx: moderngl.Context | None = None,
+                  level_people: tuple[int, ...] = LEVEL_PEOPLE) -> list[CrowdGPU]:
     """One pipeline per group of people on one template (`crowd.scene.people.build_groups`),
-    its crowd, colours and bodies uploaded."""
+    its crowd, colours and bodies uploaded; `level_people` as CrowdGPU takes it."""
     out = []
     for g in groups:
-        gpu = CrowdGPU(g.template, g.baked, ctx=ctx, model=g.model)
+        gpu = CrowdGPU(g.template, g.baked, ctx=ctx, model=g.model, level_people=level_people)
         gpu.set_crowd(g.crowd, g.colors, g.coefficients)
         out.append(gpu)
     return out

@@ -204,15 +204,19 @@ def switch_pixels(levels: Levels, radius: float, error_pixels: float = ERROR_PIX
 def choose_level(sphere_pixels: np.ndarray, thresholds: tuple[float, ...],
                  last: np.ndarray | None = None, band: float = HYSTERESIS) -> np.ndarray:
     """(N,) projected bounding-sphere diameters (px) and each person's level in the last
-    frame (None: level 0, as the GPU starts) -> (N,) level index. A level changes only once
-    the size is `band` past its switch."""
+    frame (None, or -1 for a person: none yet, as the GPU starts) -> (N,) level index. A
+    level changes only once the size is `band` past its switch; with no last level the size
+    alone decides."""
     coarser = np.zeros(sphere_pixels.shape, np.int64)
     finer = np.zeros(sphere_pixels.shape, np.int64)
+    sized = np.zeros(sphere_pixels.shape, np.int64)
     for t in thresholds:
         coarser += sphere_pixels < t * (1.0 - band)
         finer += sphere_pixels < t * (1.0 + band)
-    last = np.zeros(sphere_pixels.shape, np.int64) if last is None else last
-    return np.clip(last, coarser, finer)
+        sized += sphere_pixels < t
+    if last is None:
+        return sized
+    return np.where(last < 0, sized, np.clip(last, coarser, finer))
 
 
 def level_counts(wanted: np.ndarray, slots: tuple[int, ...]) -> np.ndarray:
