@@ -364,3 +364,37 @@ def test_each_persons_silhouette_matches_its_own_vertices():
         np.testing.assert_allclose([xs.max() + 1, ys.max() + 1], px[:, :2].max(axis=0),
                                    atol=2.0)
 
+
+
+def test_output_split_into_banks_draws_and_reads_back_the_same(monkeypatch):
+    """A crowd whose skinned output exceeds one bank (`OUTPUT_BANK_BYTES`, forced small here)
+    gets several output buffers, one multi-draw each: the picture and every person's
+    vertices are those of the one-buffer crowd."""
+    from crowd.gpu import passes
+    from crowd.view.camera import Camera, look_at, perspective
+
+    tpl = cylinder_chain(lengths=(0.4, 0.4, 0.4))
+    baked = bake_clips(tpl)
+    crowd = random_crowd(300, 1, np.random.default_rng(5), spread=6.0)
+    cam = Camera(look_at(np.array([1.0, 3.0, 12.0]), np.array([0.0, 0.5, 0.0])),
+                 perspective(np.radians(45), 1.5, 0.5, 40.0), 240, 160)
+    one = CrowdGPU(tpl, baked)
+    one.set_crowd(crowd)
+    assert len(one.banks()) == 1
+    monkeypatch.setattr(passes, "OUTPUT_BANK_BYTES", 1 << 20)
+    split = CrowdGPU(tpl, baked)
+    split.set_crowd(crowd)
+    banks = split.banks()
+    assert len(one.banks()) == 1 and len(banks) > 3
+    assert sum(people for _, people, _ in banks) == 300
+    assert all(e * layout.VEC4_BYTES <= 1 << 20 for _, _, e in banks)
+    pictures = [render_frame([g], 0.4, cam) for g in (one, split)]
+    assert (pictures[0] != pictures[0][0, 0]).any(axis=-1).sum() > 500   # people drawn
+    np.testing.assert_array_equal(pictures[1], pictures[0])
+    seen = one.visible()
+    np.testing.assert_array_equal(split.visible(), seen)
+    p1, p2 = one.positions(), split.positions()
+    np.testing.assert_array_equal(np.isnan(p2), np.isnan(p1))
+    np.testing.assert_allclose(p2[seen], p1[seen], atol=1e-6)
+    for g in (one, split):
+        g.release()

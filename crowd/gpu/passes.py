@@ -40,6 +40,10 @@ LOD_MAX = 4  # levels of detail the cull pass can choose from
 # caps bound the skinned output of a large crowd (100,000 people of two templates: 12 GB of
 # output instead of 119). Someone past a full level takes the next one.
 LEVEL_PEOPLE = (1024, 8192)
+# The most bytes of one output buffer: llvmpipe crashes drawing from a vertex buffer past
+# 2 GiB (seen at 2.5 GB), so a large crowd's output is split into banks of chunks, one buffer
+# and one indirect multi-draw each.
+OUTPUT_BANK_BYTES = 1 << 30
 NO_LEVEL = 0xFFFFFFFF  # a person's last level before any was chosen: their size alone decides
 
 
@@ -50,7 +54,8 @@ class Chunk:
     start: int
     count: int
     slots: tuple[int, ...] = ()      # people it may skin at each level at once
-    out_base: tuple[int, ...] = ()   # first output entry of its slots at each level
+    out_base: tuple[int, ...] = ()   # first entry of its slots at each level in its bank
+    bank: int = 0                    # the output buffers its slots are in
 
 
 class CrowdGPU:
@@ -121,6 +126,7 @@ class CrowdGPU:
         self.use_vertex_colors = False
         self._upload_template()
         self.count = 0
+        self._chunks: list[Chunk] = []
         self._people: list[moderngl.Buffer] = []
         self._bodies: dict[str, moderngl.Buffer] = {}
 
@@ -189,8 +195,13 @@ class CrowdGPU:
                 else 1.0 for k in range(len(self.strides))]
 
     def chunks(self) -> list[Chunk]:
+        """The people's chunks, as set_crowd split them."""
+        return self._chunks
+
+    def _split(self) -> list[Chunk]:
         """Split the people so every per-person range of a chunk, and each level's slots of
-        its output, fit a storage block, every range starting at an aligned offset."""
+        its output, fit a storage block, every range starting at an aligned offset, and the
+        output of a bank of chunks fits OUTPUT_BANK_BYTES."""
         per = self._per_person_bytes()
         size = min(self.max_block // b for b in per.values())
         share = self.level_share()
@@ -198,27 +209,42 @@ class CrowdGPU:
             size = min(size, int((self.max_block // (layout.VEC4_BYTES * stride) - 1)
                                  / share[k]))
         size = min(size, MAX_GROUPS)  # the pose and cull passes run one invocation per person
+        bank = OUTPUT_BANK_BYTES // layout.VEC4_BYTES - sum(self.strides)   # ceil's slack
+        size = min(size, int(bank / sum(sh * st for sh, st in zip(share, self.strides,
+                                                                   strict=True))))
         # Chunk starts must be aligned in every per-person buffer.
         step = 1
         for b in per.values():
             need = self.align // math.gcd(self.align, b)
             step = step * need // math.gcd(step, need)
         size = max(step, size // step * step)
-        out, base = [], 0
+        out, bank, base = [], 0, 0
         for s in range(0, self.count, size):
             count = min(size, self.count - s)
             slots = tuple(min(count, math.ceil(share[k] * count))
                           for k in range(len(self.strides)))
+            entries = sum(c * st for c, st in zip(slots, self.strides, strict=True))
+            if base and (base + entries) * layout.VEC4_BYTES > OUTPUT_BANK_BYTES:
+                bank, base = bank + 1, 0
             starts = tuple(base + sum(slots[j] * self.strides[j] for j in range(k))
                            for k in range(len(self.strides)))
-            base += sum(c * st for c, st in zip(slots, self.strides, strict=True))
-            out.append(Chunk(s, count, slots, starts))
+            base += entries
+            out.append(Chunk(s, count, slots, starts, bank))
         return out
 
+    def banks(self) -> list[tuple[int, int, int]]:
+        """(first person, people, vec4 entries of each of its output buffers) per bank."""
+        out: dict[int, list[int]] = {}
+        for ch in self.chunks():
+            entries = sum(c * st for c, st in zip(ch.slots, self.strides, strict=True))
+            b = out.setdefault(ch.bank, [ch.start, 0, 0])
+            b[1] += ch.count
+            b[2] += entries
+        return [tuple(b) for _, b in sorted(out.items())]
+
     def output_entries(self) -> int:
-        """vec4 entries of each output buffer (positions, normals): every chunk's slots."""
-        return sum(sum(c * st for c, st in zip(ch.slots, self.strides, strict=True))
-                   for ch in self.chunks())
+        """vec4 entries of the output (positions, and as many normals): every chunk's slots."""
+        return sum(b[2] for b in self.banks())
 
     def set_crowd(self, crowd: Crowd, colors: np.ndarray | None = None,
                   coefficients: np.ndarray | None = None) -> None:
@@ -246,22 +272,26 @@ class CrowdGPU:
             buf.release()
         per = self._per_person_bytes()
         self.count = n
+        self._chunks = self._split()
         self.instances = self.ctx.buffer(inst.tobytes())
         # Cleared on creation: uninitialised GPU memory must never be read back.
         self.palette = self.ctx.buffer(reserve=max(per["PALETTE"] * n, 16))
-        out = max(layout.VEC4_BYTES * self.output_entries(), 16)
-        self.out_positions = self.ctx.buffer(reserve=out)
-        self.out_normals = self.ctx.buffer(reserve=out)
+        banks = self.banks() or [(0, 0, 0)]
+        self.out_positions = [self.ctx.buffer(reserve=max(layout.VEC4_BYTES * e, 16))
+                              for _, _, e in banks]
+        self.out_normals = [self.ctx.buffer(reserve=max(layout.VEC4_BYTES * e, 16))
+                            for _, _, e in banks]
+        self._bank_people = [(first, people) for first, people, _ in banks]
         self.commands = self.ctx.buffer(reserve=max(per["COMMANDS"] * n, 16))
         self.skin_list = self.ctx.buffer(reserve=max(per["SKIN_LIST"] * n, 16))
         self.last_levels = self.ctx.buffer(np.full(max(n, 4), NO_LEVEL, np.uint32).tobytes())
         self.batches = self.ctx.buffer(reserve=layout.SKIN_BATCH.dtype.itemsize * LOD_MAX
                                        * max(len(self.chunks()), 1))
-        for buf in (self.palette, self.out_positions, self.out_normals, self.commands,
+        for buf in (self.palette, *self.out_positions, *self.out_normals, self.commands,
                     self.skin_list, self.batches):
             buf.clear()
         self._culled = False
-        self._people = [self.instances, self.palette, self.out_positions, self.out_normals,
+        self._people = [self.instances, self.palette, *self.out_positions, *self.out_normals,
                         self.commands, self.skin_list, self.batches, self.last_levels]
         self._bodies = {}
         if self.model is not None:
@@ -275,11 +305,11 @@ class CrowdGPU:
                             "BODY_INVERSE_BIND": self.ctx.buffer(ibm.tobytes())}
             self._people += list(self._bodies.values())
         color = (self.instances, layout.INSTANCE.attribute("color"), "a_color")
-        self.vao = self.ctx.vertex_array(
-            self.draw_prog, [(self.out_positions, "4f", "a_position"),
-                             (self.out_normals, "4f", "a_normal"), color],
+        self.vaos = [self.ctx.vertex_array(
+            self.draw_prog, [(pos, "4f", "a_position"), (nrm, "4f", "a_normal"), color],
             index_buffer=self.indices, index_element_size=4)
-        self._people.append(self.vao)
+            for pos, nrm in zip(self.out_positions, self.out_normals, strict=True)]
+        self._people += self.vaos
 
     # -- passes -------------------------------------------------------------------------------
 
@@ -288,8 +318,8 @@ class CrowdGPU:
             self._static[name].bind_to_storage_buffer(layout.BINDINGS[name])
 
     def _bind_output(self, chunk: Chunk, level: int) -> None:
-        for buf, name in ((self.out_positions, "OUT_POSITIONS"),
-                          (self.out_normals, "OUT_NORMALS")):
+        for buf, name in ((self.out_positions[chunk.bank], "OUT_POSITIONS"),
+                          (self.out_normals[chunk.bank], "OUT_NORMALS")):
             buf.bind_to_storage_buffer(layout.BINDINGS[name],
                                        offset=chunk.out_base[level] * layout.VEC4_BYTES,
                                        size=chunk.slots[level] * self.strides[level]
@@ -417,14 +447,17 @@ class CrowdGPU:
             self.vertex_colors.write(c.tobytes())
 
     def draw(self, camera: Camera) -> None:
-        """Draw every person's command into the bound framebuffer (one indirect multi-draw;
-        culled people have no instance and cost nothing)."""
+        """Draw every person's command into the bound framebuffer (one indirect multi-draw per
+        output bank; culled people have no instance and cost nothing)."""
         prog = self.draw_prog
         prog["u_view_proj"].write(to_gl(camera.view_proj).tobytes())
         prog["u_eye"].value = tuple(float(x) for x in camera.eye)
         prog["u_vertex_colors"].value = self.use_vertex_colors
         self.vertex_colors.bind_to_storage_buffer(layout.BINDINGS["VERTEX_COLORS"])
-        self.vao.render_indirect(self.commands, moderngl.TRIANGLES, count=self.count)
+        for vao, (first, people) in zip(self.vaos, self._bank_people, strict=True):
+            if people:
+                vao.render_indirect(self.commands, moderngl.TRIANGLES, count=people,
+                                    first=first)
 
     def commands_array(self) -> np.ndarray:
         """(N,) layout.DRAW_COMMAND records the last cull pass wrote."""
@@ -436,13 +469,15 @@ class CrowdGPU:
 
     # -- read-back ----------------------------------------------------------------------------
 
-    def _read(self, buf: moderngl.Buffer, first: int, count: int | None) -> np.ndarray:
+    def _read(self, bufs: list[moderngl.Buffer], first: int, count: int | None) -> np.ndarray:
         count = self.count - first if count is None else count
         cmd = self.commands_array()[first:first + count]
         level = self.level_of(cmd)
+        starts = [f for f, _ in self._bank_people]
         out = np.full((count, self.num_vertices, 3), np.nan, np.float32)
         for i in np.nonzero(cmd["base_vertex"] >= 0)[0]:
             ids = self.levels.vertices[level[i]]
+            buf = bufs[int(np.searchsorted(starts, first + i, side="right")) - 1]
             raw = buf.read(size=ids.size * layout.VEC4_BYTES,
                            offset=int(cmd["base_vertex"][i]) * layout.VEC4_BYTES)
             out[i, ids] = np.frombuffer(raw, np.float32).reshape(ids.size, 4)[:, :3]
