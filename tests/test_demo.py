@@ -129,3 +129,33 @@ def test_click_reports_measurements_and_percentiles():
         assert "nobody" in describe_pick(view, 160.0, 2.0)
     finally:
         view.release()
+
+
+def _people_share(view, t: float) -> float:
+    """The share of the view's pixels that show people at scene time t (drawn without the
+    floor, so every pixel not the background is a person)."""
+    from crowd.gpu.offscreen import BACKGROUND
+    from crowd.gpu.passes import render_frame
+
+    rgb = render_frame(view.pipelines, t, view.camera(), floor=False)
+    bg = np.round(np.array(BACKGROUND) * 255)
+    return float((np.abs(rgb.astype(float) - bg).max(axis=-1) > 2).mean())
+
+
+def test_a_cut_down_crowd_keeps_its_density_in_view():
+    """200 of the plaza's 4,000 at 800x450 (the demo's framing): the people cover at least
+    half as much of the frame after 33 s and after 2 min as at 1.6 s (frames 3 and 60 of a
+    window at ~0.5 s a frame); they walked off an empty floor before."""
+    from crowd.app.demo import CrowdView
+    from crowd.gpu import context
+
+    view = CrowdView(context.headless(), Path("scenes/plaza.toml"), 200, None, (800, 450),
+                     log=lambda *a: None)
+    try:
+        shares = [_people_share(view, t) for t in (1.6, 33.0, 120.0)]
+        walking = sum(int((g.crowd.lanes() > 0).sum()) for g in view.groups)
+    finally:
+        view.release()
+    assert walking > 100
+    assert shares[0] > 0.02, shares
+    assert min(shares[1:]) >= 0.5 * shares[0], shares

@@ -14,6 +14,8 @@ from ..template import Template
 from ..view.camera import Camera, look_at, perspective
 from .files import SLOT, Scene, SceneError, place_people
 
+CONFINE_LEAST = 6.0  # m: the smallest disc a cut-down crowd walks round in
+
 
 @dataclass
 class Group:
@@ -57,8 +59,9 @@ def build_groups(scene: Scene, templates: dict[str, Template], count: int | None
 
     templates : loaded templates by sex (those the scene needs).
     count : overrides the scene's head count (e.g. `--instances`). Fewer people than the
-        scene holds are the ones standing nearest the camera's target, so a cut-down crowd
-        (a software renderer's) still fills the view; more are placed by the layout.
+        scene holds are the ones standing nearest the camera's target, walking round and
+        round within the disc they stand in (`_confine`), so a cut-down crowd (a software
+        renderer's) fills the view and keeps filling it; more are placed by the layout.
     """
     n = max(count if count is not None else scene.count, scene.count)
     rng = np.random.default_rng(scene.seed)
@@ -106,7 +109,9 @@ def build_groups(scene: Scene, templates: dict[str, Template], count: int | None
                       lane_length=np.where(on_lane, place.lane_length[members], 0.0))
         groups.append(Group(sex, templates[sex], baked[sex], crowd, colors[members], members))
     if count is not None and count < n:
-        groups = _nearest(groups, np.asarray(scene.camera.target), count)
+        target = np.asarray(scene.camera.target)
+        groups = _nearest(groups, target, count)
+        groups = _confine(groups, target)
     if scene.source != "template":
         for k, g in enumerate(groups):
             give_bodies(g, scene.source, seed=scene.seed * 2 + k, log=log)
@@ -142,6 +147,37 @@ def _nearest(groups: list[Group], target: np.ndarray, count: int) -> list[Group]
                           position=c.position[k], heading=c.heading[k],
                           lane_length=c.lanes()[k])
             out.append(Group(g.sex, g.template, g.baked, crowd, g.colors[k], g.index[k]))
+    return out
+
+
+def _confine(groups: list[Group], target: np.ndarray, least: float = CONFINE_LEAST
+             ) -> list[Group]:
+    """Keep a cut-down crowd where it was chosen: the disc round `target` (on the floor) that
+    holds everyone at time 0. A walker's path becomes its chord through that disc, at least
+    half the disc's radius long, walked round and round (a lane: `Crowd.lane_length`) from
+    where it stands now, so the crowd's density in view lasts; standing people stay."""
+    where = [ground_positions(g) for g in groups]
+    radius = max(least, max(float(np.linalg.norm(w[:, [0, 2]] - target[[0, 2]], axis=1)
+                                  .max(initial=0.0)) for w in where))
+    out = []
+    for g, now in zip(groups, where, strict=True):
+        c = g.crowd
+        walk = np.linalg.norm(g.baked.stride[c.clip], axis=1) / g.baked.duration[c.clip]
+        ahead = np.stack([np.sin(c.heading), np.cos(c.heading)], -1)
+        rel = now[:, [0, 2]] - target[[0, 2]]
+        b = np.sum(rel * ahead, axis=1)
+        half = np.sqrt(np.maximum(b * b - np.sum(rel * rel, axis=1) + radius * radius, 0.0))
+        length = np.maximum(2.0 * half, 0.5 * radius)
+        back = b + 0.5 * length          # from the chord's start to where it stands now
+        moving = walk > 0
+        start = now.copy()
+        start[:, 0] -= np.sin(c.heading) * back
+        start[:, 2] -= np.cos(c.heading) * back
+        crowd = Crowd(clip=c.clip, speed=c.speed, heading=c.heading,
+                      position=np.where(moving[:, None], start, c.position),
+                      phase=np.where(moving, back / np.maximum(walk, 1e-9), c.phase),
+                      lane_length=np.where(moving, length, c.lanes()))
+        out.append(Group(g.sex, g.template, g.baked, crowd, g.colors, g.index))
     return out
 
 
