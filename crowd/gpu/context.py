@@ -49,11 +49,11 @@ def frame_samples(ctx: moderngl.Context) -> tuple[int, str]:
     """MSAA samples for a crowd frame on this context, and a sentence saying why.
 
     A software rasteriser shades and stores every sample: on llvmpipe 4x MSAA made the
-    plaza's draw 2.6x slower (2.97 s against 1.16 s at 1280x720, benchmarks/RESULTS.md), so
+    plaza's draw 2.3-2.6x slower and its frame 1.7x (1280x720, benchmarks/RESULTS.md), so
     there frames are drawn with one sample and no post filter; a GPU keeps 4x MSAA."""
     if is_software(ctx):
         return 0, (f"{renderer_name(ctx)} is a software rasteriser: frames drawn without "
-                   "MSAA (4x MSAA costs it 2.6x the draw)")
+                   "MSAA (4x MSAA costs it 2.3-2.6x the draw)")
     return GPU_SAMPLES, f"{renderer_name(ctx)}: frames drawn with {GPU_SAMPLES}x MSAA"
 
 
