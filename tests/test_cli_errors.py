@@ -79,7 +79,10 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
     far_eye = scene("far_eye.toml", "eye = [0.0, 3.2, 11.0]", "eye = [0.0, 3.2, 1e30]")
     away = scene("away.toml", "target = [0.0, 0.9, 0.0]", "target = [0.0, 0.9, 50.0]")
     nan_phase = scene("nan.toml", 'phase = "random"', "phase = nan")
+    passwd = scene("passwd.toml", 'female = "mannequin_female.glb"', 'female = "/etc/passwd"')
     os.mkfifo(tmp_path / "fifo.glb")
+    os.mkfifo(tmp_path / "fifo.toml")
+    os.mkfifo(tmp_path / "fifo.csv")
     targets = tmp_path / "targets.json"
     targets.write_text(json.dumps({"body_height": 1650.0}))
     shutil.copy(FEMALE, tmp_path / "mannequin_female.glb")
@@ -118,6 +121,20 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
                          "--out", str(out / "a.gltf")],
         "mannequin to .gltf": ["mannequin", "--sex", "female", "--out", str(out / "m.gltf")],
         "zero frames": ["bench", "--instances", "2", "--frames", "0"],
+        "scene template not glTF": ["render", "--scene", str(passwd),
+                                    "--out", str(out / "c.png")],
+        "endless scene": ["render", "--scene", "/dev/zero", "--out", str(out / "c.png")],
+        "a FIFO scene": ["render", "--scene", str(tmp_path / "fifo.toml"),
+                         "--out", str(out / "c.png")],
+        "endless targets": ["fit", str(FEMALE), "--targets", "/dev/zero",
+                            "--out", str(out / "a.glb")],
+        "a FIFO of targets": ["fit", str(FEMALE), "--targets", str(tmp_path / "fifo.csv"),
+                              "--out", str(out / "a.glb")],
+        "endless roles": ["measure", str(FEMALE), "--roles", "/dev/zero"],
+        "ten million instances": ["render", "--scene", str(SCENES / "small.toml"),
+                                  "--instances", "10000000", "--out", str(out / "c.png")],
+        "a hundred million samples": ["sample", "--count", "100000000",
+                                      "--out", str(out / "p.csv")],
     }
 
 
@@ -128,7 +145,9 @@ CASE_NAMES = ["zero scale, measure", "zero scale, segment", "float32 overflow",
               "deep targets", "deep roles", "deep scene",
               "negative seed", "out under a file", "report over the targets", "fit to .gltf",
               "mannequin to .gltf",
-              "zero frames"]
+              "zero frames", "scene template not glTF", "endless scene", "a FIFO scene",
+              "endless targets", "a FIFO of targets", "endless roles",
+              "ten million instances", "a hundred million samples"]
 
 
 @pytest.mark.parametrize("case", CASE_NAMES)
@@ -152,3 +171,31 @@ def test_ctrl_c_exits_130_with_one_line(monkeypatch, capsys):
     assert cli.main(["sample", "--count", "3"]) == 130
     err = capsys.readouterr().err
     assert err.strip() == "crowd sample: interrupted"
+
+
+def test_gpu_buffers_beyond_this_machine_are_refused(monkeypatch):
+    """On a software renderer the crowd's buffers are this machine's memory: a crowd that
+    needs more than is available is refused before any buffer is made, with both numbers."""
+    import numpy as np
+
+    from crowd import memory
+    from crowd.errors import CrowdError
+    from crowd.gpu import context
+    from crowd.gpu.passes import CrowdGPU
+    from crowd.motion.pose import Crowd, bake_clips
+
+    if not context.is_software(context.headless()):
+        pytest.skip("GPU buffers are the device's memory, not this machine's")
+    tpl = gltf_io.load(FEMALE)
+    gpu = CrowdGPU(tpl, bake_clips(tpl, ["walk"]))
+    n = 500
+    crowd = Crowd(clip=np.zeros(n, int), phase=np.zeros(n), speed=np.ones(n),
+                  position=np.zeros((n, 3)), heading=np.zeros(n))
+    monkeypatch.setattr(memory, "available_bytes", lambda: 100 << 20)
+    with pytest.raises(CrowdError, match=r"500 people of mannequin_female.glb on llvmpipe.* "
+                                         r"need about [0-9.]+ GB of memory; this machine has "
+                                         r"0\.1 GB available"):
+        gpu.set_crowd(crowd)
+    monkeypatch.undo()
+    gpu.set_crowd(crowd)     # room enough here
+    gpu.release()

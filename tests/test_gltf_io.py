@@ -269,6 +269,28 @@ def test_synthetic_model_loads(tmp_path):
     assert ch.values.shape == (3, 4) and ch.times.tolist() == [0.0, 0.5, 1.0]
 
 
+@pytest.mark.parametrize("q", [[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 2.0], [0.0, 0.0, 0.5, 0.5]])
+def test_a_node_rotation_that_is_no_unit_quaternion(tmp_path, q):
+    m = Gltf()
+    m.doc["nodes"][2]["rotation"] = q
+    err = _error(tmp_path, m)
+    assert err.field == "nodes[2].rotation" and "unit quaternion" in str(err)
+
+
+def test_rotation_keys_that_are_no_unit_quaternions(tmp_path):
+    m = Gltf()
+    keys = _rotations_z([0.0, 0.6, 0.0])
+    keys[1] *= 3.0
+    m.doc["animations"][0]["samplers"][0]["output"] = m.add(keys, FLOAT, "VEC4")
+    err = _error(tmp_path, m)
+    assert err.field == "animations[0].samplers[0].output"
+    assert "1 of 3 rotation keys" in str(err) and "key 1 has length 3" in str(err)
+    keys[1] /= 3.0
+    keys[1] *= 1.01                       # an exporter's rounding: normalised, accepted
+    m.doc["animations"][0]["samplers"][0]["output"] = m.add(keys, FLOAT, "VEC4")
+    load(m.write(tmp_path))
+
+
 def test_no_skin(tmp_path):
     m = Gltf()
     del m.doc["nodes"][0]["skin"]

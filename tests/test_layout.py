@@ -13,7 +13,7 @@ CROWD = Path(__file__).resolve().parents[1] / "crowd"
 # The stages in pipeline order; "core" is the modules at the package's top level.
 STAGES = ("core", "motion", "exchange", "analysis", "sizing", "mannequin", "view", "scene", "gpu",
           "app")
-CORE = {"__init__", "errors", "template", "transforms", "mesh"}
+CORE = {"__init__", "errors", "memory", "template", "transforms", "mesh"}
 
 
 def _module(path: Path) -> list[str]:

@@ -238,6 +238,60 @@ def test_lanes_that_overlap_side_by_side_are_refused(tmp_path):
     assert err.value.field == "layout.lanes"
 
 
+def _overlaps_brute(lanes, width):
+    """Every overlapping pair, pair by pair (the quadratic check the sweep replaced)."""
+    from crowd.scene.files import PARALLEL_RAD, TRACK, _Lane
+
+    f = [_Lane.of(lane, width) for lane in lanes]
+    out = set()
+    for i in range(len(f)):
+        for j in range(i + 1, len(f)):
+            a, b = f[i], f[j]
+            turn = np.arccos(np.clip(a.u @ b.u, -1, 1))
+            if (a.family == b.family and turn < PARALLEL_RAD / 2
+                    and abs(a.middle - b.middle) < max(width, TRACK) - 1e-9
+                    and a.start < b.end and b.start < a.end):
+                out.add((i, j))
+    return out
+
+
+def test_the_lane_overlap_sweep_finds_what_checking_every_pair_finds():
+    from crowd.scene.files import _overlapping_lanes
+
+    rng = np.random.default_rng(4)
+    for trial in range(300):
+        n = int(rng.integers(2, 12))
+        lanes = []
+        for _ in range(n):
+            x0, z = rng.integers(-6, 6, 2) * 1.5
+            length = float(rng.integers(1, 8)) * 2.0
+            lane = [float(x0), float(z), float(x0) + length, float(z)]
+            if rng.random() < 0.3:        # some run along z
+                lane = [lane[1], lane[0], lane[3], lane[2]]
+            if rng.random() < 0.3:        # some walked the other way
+                lane = lane[2:] + lane[:2]
+            lanes.append(lane)
+        width = float(rng.choice([1.0, 3.0, 4.5]))
+        want = _overlaps_brute(lanes, width)
+        got = _overlapping_lanes(lanes, width)
+        assert (got is None) == (not want), (trial, lanes, width, got, want)
+        assert got is None or got in want
+
+
+def test_twenty_thousand_lanes_load(tmp_path):
+    """The overlap check is a sweep, not every pair (20,000 lanes never finished before)."""
+    lanes = ", ".join(f"[{x}.0, {z * 5}.0, {x + 3}.0, {z * 5}.0]"
+                      for z in range(200) for x in range(0, 400, 4))
+    path = scene_file(tmp_path, GOOD.replace(
+        "lanes = [[-10.0, 0.0, 10.0, 0.0], [0.0, -8.0, 0.0, 8.0]]", f"lanes = [{lanes}]"))
+    assert len(load_scene(path).layout.lanes) == 20_000
+    bad = lanes + ", [1.0, 1.0, 2.0, 1.0]"          # one beside the first, overlapping it
+    path = scene_file(tmp_path, GOOD.replace(
+        "lanes = [[-10.0, 0.0, 10.0, 0.0], [0.0, -8.0, 0.0, 8.0]]", f"lanes = [{bad}]"))
+    with pytest.raises(SceneError, match=r"lanes\[0\] and lanes\[20000\] run side by side"):
+        load_scene(path)
+
+
 def test_at_a_crossing_two_men_s_skins_stay_apart(tmp_path):
     """Roots apart is not bodies apart: two single-track lanes crossing, every place taken by
     the male mannequin, skinned by the numpy reference over a lattice period: the nearest two

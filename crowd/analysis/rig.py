@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CrowdError
+from ..exchange.io_util import read_text_input
 from ..template import Template
 
 LONG_REACH = 0.15  # fraction of the skeleton's size a limb subtree must reach (fingers do not)
@@ -612,8 +613,9 @@ def load_mapping(path: str | Path) -> dict[str, str]:
     Returns role -> joint name. RigError naming the file and key for anything else.
     """
     path = Path(path)
+    text = read_text_input(path, lambda why: RigError(str(path), why))
     try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise RigError(str(path), f"not valid TOML: {exc}") from exc
     except RecursionError:

@@ -17,7 +17,6 @@ import contextlib
 import heapq
 import json
 import os
-import stat
 import struct
 import urllib.parse
 import warnings
@@ -28,13 +27,16 @@ import numpy as np
 
 from crowd import __version__
 from crowd.errors import GltfError
-from crowd.exchange.io_util import atomic_write_bytes
+from crowd.exchange.io_util import atomic_write_bytes, read_regular
 from crowd.mesh import vertex_normals
 from crowd.motion.animation import rest_pose
 from crowd.motion.skinning import cofactor3, global_matrices, local_matrices
 from crowd.template import INTERPOLATIONS, PATH_WIDTH, PATHS, Channel, Clip, Template
 from crowd.transforms import decompose_trs, from_gltf, to_gltf, transform_points, trs_matrix
 
+# How far from 1 a rotation's length may be (the spec asks for unit quaternions; exporters
+# and normalised-integer keys are off by up to ~1e-2): it is normalised, anything else refused.
+UNIT_QUATERNION_TOL = 0.05
 MAX_FILE_BYTES = 1 << 30  # bytes; a .glb, .gltf or .bin file larger than this is refused unread
 MAX_ELEMENTS = 1 << 26  # elements of an accessor with no bufferView (zeros plus sparse values)
 WEIGHT_SUM_TOL = 1e-5  # |sum of a vertex's weights - 1| above which it counts as unnormalised
@@ -82,23 +84,6 @@ def _kind(ctype: int, normalized: bool) -> str:
     return f"normalised {name}" if normalized else name
 
 
-def _read_regular(path: Path, limit: int, fail) -> bytes:
-    """At most `limit` bytes of a regular file; fail(why) for anything else (a FIFO would
-    block, /dev/zero never ends, and neither reports a size to check first) or for a file
-    longer than MAX_FILE_BYTES."""
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
-    except OSError as exc:
-        raise fail(f"cannot be opened ({exc.strerror})") from None
-    with os.fdopen(fd, "rb") as fh:
-        if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
-            raise fail("is not a regular file")
-        data = fh.read(min(limit, MAX_FILE_BYTES) + 1)
-    if len(data) > MAX_FILE_BYTES:
-        raise fail(f"over {MAX_FILE_BYTES} bytes; larger files are refused")
-    return data[:limit]
-
-
 class _Reader:
     """The JSON of one glTF file and lazy, checked access to its buffers and accessors."""
 
@@ -106,7 +91,7 @@ class _Reader:
         self.path = path
         self._bin: memoryview | None = None
         self._buffers: dict[int, memoryview] = {}
-        data = _read_regular(path, MAX_FILE_BYTES, lambda why: self.fail("file", why))
+        data = read_regular(path, MAX_FILE_BYTES, lambda why: self.fail("file", why))
         text = self._split_glb(data) if data[:4] == b"glTF" else memoryview(data)
         try:
             doc = json.loads(bytes(text).decode("utf-8-sig"))
@@ -256,7 +241,8 @@ class _Reader:
         if length > MAX_FILE_BYTES:
             raise self.fail(field, f"byteLength {length}; files over {MAX_FILE_BYTES} bytes are "
                                    "refused")
-        data = _read_regular(target, length, lambda why: self.fail(field, f"{uri!r}: {why}"))
+        data = read_regular(target, length, lambda why: self.fail(field, f"{uri!r}: {why}"),
+                            longer_ok=True)
         if len(data) < length:
             raise self.fail(field, f"{uri!r} has {len(data)} bytes, byteLength says {length}")
         return data
@@ -588,7 +574,7 @@ def _rest_trs(r: _Reader, i: int, node: dict) -> tuple[np.ndarray, np.ndarray, n
                r.numbers(node, "rotation", field, 4, [0.0, 0.0, 0.0, 1.0]),
                r.numbers(node, "scale", field, 3, [1.0, 1.0, 1.0]))
         _check_trs(r, field, ("translation", "rotation", "scale"), *trs)
-        return trs
+        return trs[0], trs[1] / np.linalg.norm(trs[1]), trs[2]
     if any(k in node for k in ("translation", "rotation", "scale")):
         raise r.fail(f"{field}.matrix", "set together with translation/rotation/scale; a node "
                                         "has one or the other")
@@ -612,9 +598,9 @@ def _check_trs(r: _Reader, field: str, names: tuple[str, str, str], t: np.ndarra
         raise r.fail(f"{field}.{names[0]}", f"{t.tolist()} is not a position: expected finite "
                                             f"metres within {MAX_METRES:g} of the origin")
     n = float(np.linalg.norm(q))
-    if not 1e-6 < n < 1e6:
-        raise r.fail(f"{field}.{names[1]}", f"{q.tolist()} is not a rotation: expected a "
-                                            "quaternion of about unit length")
+    if not abs(n - 1.0) <= UNIT_QUATERNION_TOL:
+        raise r.fail(f"{field}.{names[1]}", f"{q.tolist()} is not a rotation: expected a unit "
+                                            f"quaternion (length {n:.6g})")
     if np.abs(s).min() < MIN_SCALE or np.abs(s).max() > 1.0 / MIN_SCALE:
         raise r.fail(f"{field}.{names[2]}", f"{s.tolist()} makes the node's transform "
                                             f"singular: expected scales within {MIN_SCALE:g} "
@@ -674,6 +660,16 @@ def _clips(r: _Reader, new_index: dict[int, int], num_nodes: int) -> tuple[list[
                 raise r.fail(f"{sfield}.output", f"{values.shape[0]} values for {times.size} "
                                                  f"keys; {interpolation} needs {per_key} per key")
             _finite(r, values, f"{sfield}.output", "values")
+            if path == "rotation":
+                # CUBICSPLINE tangents are no rotations; keys are every third value from 1.
+                keys = values[1::3] if per_key == 3 else values
+                lengths = np.linalg.norm(keys.astype(np.float64), axis=1)
+                off = np.nonzero(np.abs(lengths - 1.0) > UNIT_QUATERNION_TOL)[0]
+                if off.size:
+                    raise r.fail(f"{sfield}.output", f"{off.size} of {keys.shape[0]} rotation "
+                                                     f"keys are no unit quaternions (key "
+                                                     f"{int(off[0])} has length "
+                                                     f"{lengths[off[0]]:.6g})")
             if per_key == 3:
                 values = values.reshape(times.size, 3, width)
             out.append(Channel(new_index[node], path, interpolation, times.astype(np.float32),

@@ -10,6 +10,36 @@ from pathlib import Path
 
 from ..errors import CrowdError
 
+TEXT_INPUT_BYTES = 64 << 20  # a scene, targets or roles file larger than this is refused
+
+
+def read_regular(path: str | Path, limit: int, fail, longer_ok: bool = False) -> bytes:
+    """At most `limit` bytes of a regular file (a longer one refused, or with `longer_ok` cut
+    to them); fail(why) -> an exception to raise for anything else (a FIFO would block,
+    /dev/zero never ends, and neither reports a size to check first)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except OSError as exc:
+        raise fail(f"cannot be opened ({exc.strerror})") from None
+    with os.fdopen(fd, "rb") as fh:
+        if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
+            raise fail("is not a regular file")
+        data = fh.read(limit + 1)
+    if len(data) > limit:
+        if longer_ok:
+            return data[:limit]
+        raise fail(f"over {limit} bytes; larger files are refused")
+    return data
+
+
+def read_text_input(path: str | Path, fail, limit: int = TEXT_INPUT_BYTES) -> str:
+    """A user's text file (scene, targets, roles) as UTF-8, read as `read_regular` reads."""
+    data = read_regular(path, limit, fail)
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise fail(f"is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     """Write data to a temporary file beside path, then rename it over path.

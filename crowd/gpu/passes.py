@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import moderngl
 import numpy as np
 
+from .. import memory
 from ..motion.pose import BakedClips, Crowd
 from ..sizing.body import LENGTH_CHAINS, vertex_terms
 from ..template import Template
@@ -273,6 +274,10 @@ class CrowdGPU:
         per = self._per_person_bytes()
         self.count = n
         self._chunks = self._split()
+        need = n * sum(per.values()) + 2 * layout.VEC4_BYTES * self.output_entries()
+        if context.is_software(self.ctx):    # its buffers are this machine's memory
+            memory.require(need, f"{n:,} people of {self.template.name} on "
+                                 f"{context.renderer_name(self.ctx)}")
         self.instances = self.ctx.buffer(inst.tobytes())
         # Cleared on creation: uninitialised GPU memory must never be read back.
         self.palette = self.ctx.buffer(reserve=max(per["PALETTE"] * n, 16))

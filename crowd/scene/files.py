@@ -49,6 +49,8 @@ lanes, watching.
 
 from __future__ import annotations
 
+import bisect
+import heapq
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -58,6 +60,7 @@ import numpy as np
 
 from ..errors import CrowdError
 from ..exchange.gltf_io import MAX_METRES  # a scene's places lie as near as a body's
+from ..exchange.io_util import read_text_input
 
 SOURCES = ("ansur2", "table2", "template")
 LAYOUTS = ("grid", "random", "paths")
@@ -187,6 +190,8 @@ def _resolve_template(path: Path, f: _Fields, key: str, value: object) -> Path:
 
     if not isinstance(value, str):
         raise f.fail(key, f"expected a file name, got {value!r}")
+    if Path(value).suffix.lower() not in (".glb", ".gltf"):
+        raise f.fail(key, f"expected a glTF template (.glb or .gltf), got {value!r}")
     for cand in (path.parent / value, scenes_dir() / value):
         if cand.is_file():
             return cand.resolve()
@@ -197,8 +202,9 @@ def _resolve_template(path: Path, f: _Fields, key: str, value: object) -> Path:
 def load_scene(path: str | Path) -> Scene:
     """Read and validate a scene file."""
     path = Path(path)
+    text = read_text_input(path, lambda why: SceneError(path, "(file)", why))
     try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(path, "(syntax)", str(exc)) from None
     except RecursionError:
@@ -248,7 +254,9 @@ def load_scene(path: str | Path) -> Scene:
     lane_width = lay.number("lane_width", 3.0, 0.0, 100.0)
     pace = lay.number("pace", 1.25, 0.1, 5.0)
     if kind == "paths":
-        for i, j in _overlapping_lanes(lanes, lane_width):
+        pair = _overlapping_lanes(lanes, lane_width)
+        if pair is not None:
+            i, j = pair
             raise lay.fail("lanes", f"lanes[{i}] and lanes[{j}] run side by side and overlap: "
                                     f"their walkers would share tracks (set their centre "
                                     f"lines at least {max(lane_width, TRACK):g} m apart)")
@@ -362,19 +370,39 @@ def _slot_phase(family: int, sign: np.ndarray, track: np.ndarray) -> np.ndarray:
     return np.mod(phase, SLOT)
 
 
+PARALLEL_RAD = 1e-6  # lanes whose directions differ by less are parallel
+
+
 def _overlapping_lanes(lanes: list[tuple[float, float, float, float]], width: float
-                       ) -> list[tuple[int, int]]:
-    """Pairs of parallel lanes whose bands overlap (they would share tracks)."""
+                       ) -> tuple[int, int] | None:
+    """A pair (i < j) of parallel lanes whose bands overlap (they would share tracks), or
+    None. O(n log n): lanes are grouped by direction (a bin of PARALLEL_RAD with the next),
+    and within a group swept in order of their starts along u, keeping the lanes still
+    running sorted by centre line, where only the nearest on either side can be too near."""
     frames = [_Lane.of(lane, width) for lane in lanes]
-    out = []
-    for i, a in enumerate(frames):
-        for j in range(i + 1, len(frames)):
-            b = frames[j]
-            if (a.family == b.family and abs(a.u @ b.u) > 1 - 1e-9
-                    and abs(a.middle - b.middle) < max(width, TRACK) - 1e-9
-                    and a.start < b.end and b.start < a.end):
-                out.append((i, j))
-    return out
+    near = max(width, TRACK) - 1e-9
+    bins: dict[tuple[int, int], list[int]] = {}
+    for k, f in enumerate(frames):
+        angle = math.atan2(f.u[1 - f.family], f.u[f.family])
+        bins.setdefault((f.family, math.floor(angle / PARALLEL_RAD)), []).append(k)
+    found = []
+    for (family, b), members in bins.items():
+        group = sorted(set(members) | set(bins.get((family, b + 1), ())),
+                       key=lambda k: frames[k].start)
+        running: list[tuple[float, int]] = []   # (centre line, lane), sorted
+        ends: list[tuple[float, float, int]] = []   # heap of (end, centre line, lane)
+        for k in group:
+            f = frames[k]
+            while ends and ends[0][0] <= f.start:
+                _, m, j = heapq.heappop(ends)
+                del running[bisect.bisect_left(running, (m, j))]
+            at = bisect.bisect_left(running, (f.middle, k))
+            for m, j in running[max(at - 1, 0):at + 1]:
+                if abs(m - f.middle) < near:
+                    found.append((min(j, k), max(j, k)))
+            running.insert(at, (f.middle, k))
+            heapq.heappush(ends, (f.end, f.middle, k))
+    return min(found) if found else None
 
 
 def _lane_slots(lanes: list[_Lane]) -> tuple[np.ndarray, ...]:

@@ -9,11 +9,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import memory
 from ..motion.pose import BakedClips, Crowd, bake_clips
 from ..template import Template
 from ..view.camera import Camera, look_at, perspective
 from .files import SLOT, Scene, SceneError, place_people
 
+# Peak bytes per person of placing a scene's people and of giving them bodies (the fit's
+# temporaries), measured with tracemalloc on the plaza: 55 k at the fit's peak.
+PLACE_BYTES = 2_000
+PERSON_BYTES = 56_000
 CONFINE_LEAST = 6.0  # m: the smallest disc a cut-down crowd walks round in
 
 
@@ -64,6 +69,9 @@ def build_groups(scene: Scene, templates: dict[str, Template], count: int | None
         renderer's) fills the view and keeps filling it; more are placed by the layout.
     """
     n = max(count if count is not None else scene.count, scene.count)
+    fitted = min(n, count) if count is not None else n
+    memory.require(n * PLACE_BYTES + (fitted * PERSON_BYTES if scene.source != "template"
+                                      else 0), f"{fitted:,} people of {scene.name}")
     rng = np.random.default_rng(scene.seed)
     female = rng.random(n) < scene.female_fraction
     weights = np.asarray(scene.motion.weights, dtype=np.float64)

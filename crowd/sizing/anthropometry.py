@@ -31,6 +31,7 @@ the ANSUR II female wrist girth's figures in `TABLE2`. Table 2 describes women o
 from __future__ import annotations
 
 import csv
+import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,8 +39,10 @@ from statistics import NormalDist
 
 import numpy as np
 
+from .. import memory
 from ..analysis.catalogue import KEYS, LANDMARKS
 from ..errors import CrowdError
+from ..exchange.io_util import read_text_input
 
 SEXES = ("female", "male")
 SOURCES = ("ansur2", "table2")
@@ -48,6 +51,7 @@ SURVEY_FILES = {"female": "ANSUR II FEMALE Public.csv", "male": "ANSUR II MALE P
 # tests and the scripts that derive the shipped statistics read them.
 ANSUR2_DIR = Path(__file__).resolve().parents[3] / "shared" / "data" / "ansur2"
 STATS_PATH = Path(__file__).resolve().parents[1] / "data" / "ansur2_stats.json"
+SAMPLE_BYTES = 1_200  # peak bytes per sampled person (0.97 k measured with tracemalloc)
 EXTRA_COLUMNS = ("weight_kg",)
 QUANTILES = 201  # points of each key's empirical distribution kept in the shipped model
 
@@ -378,6 +382,7 @@ def sample_population(count: int, sex: str = "female", source: str = "ansur2", s
         raise PopulationError(f"sex must be female, male or mixed, got {sex!r}")
     if source not in SOURCES:
         raise PopulationError(f"source must be one of {', '.join(SOURCES)}, got {source!r}")
+    memory.require(count * SAMPLE_BYTES, f"{count:,} sampled people")
     rng = np.random.default_rng(seed)
     if sex == "mixed":
         female = rng.random(count) < female_fraction
@@ -592,12 +597,12 @@ def read_people_csv(path: str | Path) -> tuple[list[str], np.ndarray, dict[str, 
     (weight_kg) are left out. PopulationError naming the file, row and column otherwise."""
 
     path = Path(path)
+    if not path.exists():
+        raise PopulationError(f"{path}: targets file not found")
+    text = read_text_input(path, lambda why: PopulationError(f"{path}: targets file {why}"))
     try:
-        with open(path, newline="", encoding="utf-8") as f:
-            rows = [r for r in csv.reader(f) if r]
-    except FileNotFoundError:
-        raise PopulationError(f"{path}: targets file not found") from None
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        rows = [r for r in csv.reader(io.StringIO(text, newline="")) if r]
+    except csv.Error as exc:
         raise PopulationError(f"{path}: not a CSV of people ({exc})") from None
     if not rows or rows[0][:2] != ["person", "sex"]:
         raise PopulationError(f"{path}: expected a header starting person,sex then keys (as "

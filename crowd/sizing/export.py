@@ -30,7 +30,7 @@ import numpy as np
 from ..analysis.landmarks import KEYS, analyse
 from ..errors import CrowdError
 from ..exchange import gltf_io
-from ..exchange.io_util import atomic_write_text, make_folder
+from ..exchange.io_util import atomic_write_text, make_folder, read_text_input
 from ..motion.animation import sample_clip
 from ..motion.skinning import global_matrices, joint_palette, linear_blend_skin, local_matrices
 from ..template import Channel, Clip, Template
@@ -272,11 +272,12 @@ def read_request(spec: str, sex: str | None = None) -> Request:
     if path.suffix.lower() == ".csv":
         ids, sexes, values = read_people_csv(path)
         return Request(values, "survey", np.full(len(ids), sex) if sex else sexes, ids)
+    if not path.exists():
+        raise CrowdError(f"{path}: targets file not found")
+    text = read_text_input(path, lambda why: CrowdError(f"{path}: targets file {why}"))
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CrowdError(f"{path}: targets file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        doc = json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as exc:
         raise CrowdError(f"{path}: not a JSON targets file ({exc})") from None
     if not isinstance(doc, dict) or not doc:
         raise CrowdError(f"{path}: expected a JSON object {{key: mm, ...}} with keys from "
