@@ -131,6 +131,8 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
         "a FIFO of targets": ["fit", str(FEMALE), "--targets", str(tmp_path / "fifo.csv"),
                               "--out", str(out / "a.glb")],
         "endless roles": ["measure", str(FEMALE), "--roles", "/dev/zero"],
+        "report under a file": ["fit", str(FEMALE), "--targets", "ansur2:female:10037",
+                                "--out", str(out / "a.glb"), "--report", str(FEMALE) + "/r.json"],
         "ten million instances": ["render", "--scene", str(SCENES / "small.toml"),
                                   "--instances", "10000000", "--out", str(out / "c.png")],
         "a hundred million samples": ["sample", "--count", "100000000",
@@ -147,7 +149,7 @@ CASE_NAMES = ["zero scale, measure", "zero scale, segment", "float32 overflow",
               "mannequin to .gltf",
               "zero frames", "scene template not glTF", "endless scene", "a FIFO scene",
               "endless targets", "a FIFO of targets", "endless roles",
-              "ten million instances", "a hundred million samples"]
+              "report under a file", "ten million instances", "a hundred million samples"]
 
 
 @pytest.mark.parametrize("case", CASE_NAMES)
@@ -199,3 +201,29 @@ def test_gpu_buffers_beyond_this_machine_are_refused(monkeypatch):
     monkeypatch.undo()
     gpu.set_crowd(crowd)     # room enough here
     gpu.release()
+
+
+def test_a_fit_that_cannot_write_its_report_writes_nothing(tmp_path, monkeypatch, capsys):
+    """All or nothing: when the report cannot be written after the fit (here: the write
+    fails), neither file is left, nor the hidden avatar it was measured as; an existing
+    avatar it replaces keeps its mode."""
+    from crowd.sizing import export
+
+    out, report = tmp_path / "a.glb", tmp_path / "a.json"
+    argv = ["fit", str(FEMALE), "--targets", "ansur2:female:10037", "--out", str(out),
+            "--report", str(report)]
+
+    def fail(path, text):
+        raise OSError(28, "No space left on device", str(path))
+
+    monkeypatch.setattr(export, "atomic_write_text", fail)
+    assert cli.main(argv) == 2
+    assert "No space left" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.undo()
+    out.write_bytes(b"old")
+    out.chmod(0o600)
+    assert cli.main(argv) == 0
+    assert out.stat().st_mode & 0o777 == 0o600 and report.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.glb", "a.json"]
+    assert gltf_io.load(out).num_vertices > 1000

@@ -72,6 +72,18 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     return path
 
 
+def check_output_path(path: str | Path) -> Path:
+    """Before the work: CrowdError when `path` cannot be written because a part of the way
+    to it is a file (creates nothing)."""
+    path = Path(path)
+    for p in path.parents:
+        if p.exists():
+            if not p.is_dir():
+                raise CrowdError(f"{path}: cannot write there: {p} is a file, not a folder")
+            break
+    return path
+
+
 def make_folder(folder: str | Path, for_path: str | Path | None = None) -> Path:
     """Create `folder` (and its parents) if missing; CrowdError naming the output when a part
     of the way is a file, not a folder."""

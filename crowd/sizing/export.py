@@ -21,7 +21,10 @@ measured by a fresh analysis of the file as written (`crowd.analysis.landmarks.a
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,7 +33,12 @@ import numpy as np
 from ..analysis.landmarks import KEYS, analyse
 from ..errors import CrowdError
 from ..exchange import gltf_io
-from ..exchange.io_util import atomic_write_text, make_folder, read_text_input
+from ..exchange.io_util import (
+    atomic_write_text,
+    check_output_path,
+    make_folder,
+    read_text_input,
+)
 from ..motion.animation import sample_clip
 from ..motion.skinning import global_matrices, joint_palette, linear_blend_skin, local_matrices
 from ..template import Channel, Clip, Template
@@ -375,16 +383,17 @@ def report(fitted: Fit, i: int, achieved: np.ndarray, model: BodyModel, body: Te
 
 
 def _written(model: BodyModel, fitted: Fit, i: int, out: Path, completed: list,
-             best_effort: bool, extra: dict) -> dict:
-    """Write body i of a fit as the avatar `out` and make its report: a fresh analysis of
+             best_effort: bool, extra: dict, stage: Path | None = None) -> dict:
+    """Write body i of a fit as the avatar `out` (or, with `stage`, there, for the caller to
+    move to `out` once everything else is written) and make its report: a fresh analysis of
     the file as written (its own rig, segments and slices, knowing nothing of the template or
     the fit), what anyone measuring it finds. A best-effort body can be too far from any
     person for that (a crotch above its waist); its report then gives the template's rules
     evaluated on it, and says so."""
     tpl = model.template
     body = avatar(model, fitted.params[i], name=f"{tpl.name} fitted")
-    gltf_io.save(body, out)
-    written = gltf_io.load(out)
+    gltf_io.save(body, stage or out)
+    written = gltf_io.load(stage or out)
     if written.num_vertices != tpl.num_vertices:
         raise CrowdError(f"{out}: read back {written.num_vertices} vertices, wrote "
                          f"{tpl.num_vertices}")
@@ -429,12 +438,27 @@ def write_avatar(template: str | Path, request: Request, out: str | Path,
         raise CrowdError(f"--report {report_path} is the avatar file --out")
     if len(request.ids) != 1:
         raise CrowdError(f"{len(request.ids)} people to fit: give --out-dir for a batch")
+    for path in (out, report_path):
+        if path is not None:
+            check_output_path(path)
     model = build_model(gltf_io.load(template))
     completed = request_targets(model, request)
     fitted = fit(model, completed[0], best_effort=best_effort, predicted=completed[1])
-    doc = _written(model, fitted, 0, out, completed, best_effort, {})
-    if report_path is not None:
-        atomic_write_text(report_path, json.dumps(doc, indent=2) + "\n")
+    # All or nothing: the avatar is written beside `out` under a hidden name, measured there,
+    # and moved into place only once its report is written (a missed target or an unwritable
+    # report leaves neither).
+    make_folder(out.parent, out)
+    stage = out.with_name(f".{out.stem}.pending.glb")
+    try:
+        doc = _written(model, fitted, 0, out, completed, best_effort, {}, stage=stage)
+        with contextlib.suppress(FileNotFoundError):
+            os.chmod(stage, stat.S_IMODE(os.stat(out).st_mode))   # a file replaced keeps its mode
+        if report_path is not None:
+            atomic_write_text(report_path, json.dumps(doc, indent=2) + "\n")
+        os.replace(stage, out)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            stage.unlink()
     return doc
 
 
