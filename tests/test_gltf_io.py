@@ -291,6 +291,43 @@ def test_rotation_keys_that_are_no_unit_quaternions(tmp_path):
     load(m.write(tmp_path))
 
 
+def test_a_large_data_uri_is_read_in_about_twice_its_size(tmp_path):
+    """A .gltf whose buffer is a 30 MB data URI: its bytes are let go once decoded and the
+    base64 is decoded a slice at a time into the result, so reading it peaks (tracemalloc)
+    near twice the file, not four times (file, text, parsed URI, decoded copy) plus a
+    buffer the size of MAX_FILE_BYTES."""
+    import tracemalloc
+
+    m = Gltf()
+    m.bin += bytes(30 << 20)          # unused bytes after the model's, as padding
+    path = m.write(tmp_path)
+    size = path.stat().st_size
+    tracemalloc.start()
+    try:
+        t = load(path)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert t.num_vertices == len(Gltf.POSITIONS)
+    assert peak < 2.3 * size, f"{peak / size:.2f}x the file"
+
+
+def test_bad_base64_in_a_data_uri(tmp_path):
+    m = Gltf()
+    path = m.write(tmp_path)
+    doc = json.loads(path.read_text())
+    uri = doc["buffers"][0]["uri"]
+    doc["buffers"][0]["uri"] = uri[:-8] + "!!!!" + uri[-4:]
+    path.write_text(json.dumps(doc))
+    with pytest.raises(GltfError, match="not valid base64") as err:
+        load(path)
+    assert err.value.field == "buffers[0].uri"
+    doc["buffers"][0]["uri"] = doc["buffers"][0]["uri"][:-1]      # not a multiple of 4
+    path.write_text(json.dumps(doc))
+    with pytest.raises(GltfError, match="multiple of 4"):
+        load(path)
+
+
 def test_no_skin(tmp_path):
     m = Gltf()
     del m.doc["nodes"][0]["skin"]

@@ -92,9 +92,16 @@ class _Reader:
         self._bin: memoryview | None = None
         self._buffers: dict[int, memoryview] = {}
         data = read_regular(path, MAX_FILE_BYTES, lambda why: self.fail("file", why))
-        text = self._split_glb(data) if data[:4] == b"glTF" else memoryview(data)
         try:
-            doc = json.loads(bytes(text).decode("utf-8-sig"))
+            if data[:4] == b"glTF":
+                text = bytes(self._split_glb(data)).decode("utf-8-sig")
+            else:
+                # A .gltf's bytes are let go once decoded: with a large data URI in it, the
+                # file, its text and the parsed URI would otherwise all be held at once.
+                text = data.decode("utf-8-sig")
+                del data
+            doc = json.loads(text)
+            del text
         except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
             raise self.fail("JSON", f"not valid UTF-8 JSON ({exc})") from None
         if not isinstance(doc, dict):
@@ -196,6 +203,7 @@ class _Reader:
             raise self.fail(f"{field}.uri", f"expected a string, got {type(uri).__name__}")
         elif uri[:5].lower() == "data:":
             data = memoryview(self._data_uri(uri, f"{field}.uri"))
+            del buf["uri"], uri     # the text is decoded: let it go
         else:
             data = memoryview(self._file_beside(uri, length, f"{field}.uri"))
         if len(data) < length:
@@ -203,14 +211,28 @@ class _Reader:
         self._buffers[index] = data[:length]
         return self._buffers[index]
 
-    def _data_uri(self, uri: str, field: str) -> bytes:
-        header, comma, payload = uri.partition(",")
-        if not comma or not header.lower().endswith(";base64"):
+    def _data_uri(self, uri: str, field: str) -> bytearray:
+        comma = uri.find(",", 0, 1024)
+        if comma < 0 or not uri[:comma].lower().endswith(";base64"):
             raise self.fail(field, f"{uri[:40]!r}...: only base64 data URIs are supported")
+        # Decoded a slice at a time into the result, so no copy of the whole payload is made
+        # (a slice of a str is a copy).
+        size = len(uri) - comma - 1
+        if size % 4:
+            raise self.fail(field, f"data URI is not valid base64 (its {size} characters are "
+                                   "not a multiple of 4)")
+        out = bytearray(size // 4 * 3 - len(uri[-2:]) + len(uri[-2:].rstrip("=")))
+        step, pos = 4 << 20, 0
         try:
-            return base64.b64decode(payload, validate=True)
-        except binascii.Error as exc:
+            for at in range(comma + 1, len(uri), step):
+                part = base64.b64decode(uri[at:at + step], validate=True)
+                out[pos:pos + len(part)] = part
+                pos += len(part)
+        except (binascii.Error, ValueError) as exc:
             raise self.fail(field, f"data URI is not valid base64 ({exc})") from None
+        if pos != len(out):
+            raise self.fail(field, "data URI is not valid base64 (padding inside it)")
+        return out
 
     def _file_beside(self, uri: str, length: int, field: str) -> bytes:
         """Read `length` bytes of a relative URI, which must stay inside the file's folder."""

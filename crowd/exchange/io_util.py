@@ -22,9 +22,12 @@ def read_regular(path: str | Path, limit: int, fail, longer_ok: bool = False) ->
     except OSError as exc:
         raise fail(f"cannot be opened ({exc.strerror})") from None
     with os.fdopen(fd, "rb") as fh:
-        if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
+        st = os.fstat(fh.fileno())
+        if not stat.S_ISREG(st.st_mode):
             raise fail("is not a regular file")
-        data = fh.read(limit + 1)
+        # A regular file's size is known: read that much (and one byte more, should it have
+        # grown), not a buffer of `limit` bytes.
+        data = fh.read(min(st.st_size, limit) + 1)
     if len(data) > limit:
         if longer_ok:
             return data[:limit]
