@@ -232,6 +232,10 @@ def test_sample_round_trip(models_dir, tmp_path, name):
     assert np.array_equal(position.min, t.positions.min(axis=0).tolist())
     assert np.array_equal(position.max, t.positions.max(axis=0).tolist())
     assert len(g.binary_blob()) % 4 == 0
+    # It wears a plain dielectric, not the spec's default (metallic 1: a dark silhouette).
+    material = g.materials[g.meshes[0].primitives[0].material].pbrMetallicRoughness
+    assert material.metallicFactor == 0.0 and 0.3 <= material.roughnessFactor <= 0.9
+    assert min(material.baseColorFactor[:3]) > 0.3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.glb"]  # no temporary left
 
 

@@ -37,6 +37,11 @@ from crowd.transforms import decompose_trs, from_gltf, to_gltf, transform_points
 # How far from 1 a rotation's length may be (the spec asks for unit quaternions; exporters
 # and normalised-integer keys are off by up to ~1e-2): it is normalised, anything else refused.
 UNIT_QUATERNION_TOL = 0.05
+# What a written avatar wears: without a material glTF players use metallic 1, roughness 1,
+# a dark flat silhouette under image-based light. A plain dielectric of a light skin tone
+# (linear base colour), as rough as skin looks.
+SKIN_MATERIAL = {"name": "skin", "pbrMetallicRoughness": {
+    "baseColorFactor": [0.80, 0.58, 0.47, 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.6}}
 MAX_FILE_BYTES = 1 << 30  # bytes; a .glb, .gltf or .bin file larger than this is refused unread
 MAX_ELEMENTS = 1 << 26  # elements of an accessor with no bufferView (zeros plus sparse values)
 WEIGHT_SUM_TOL = 1e-5  # |sum of a vertex's weights - 1| above which it counts as unnormalised
@@ -874,7 +879,7 @@ def _document(t: Template) -> tuple[dict, bytes]:
         "JOINTS_0": b.add(t.joints, UNSIGNED_SHORT, "VEC4", target=ARRAY_BUFFER),
         "WEIGHTS_0": b.add(t.weights, FLOAT, "VEC4", target=ARRAY_BUFFER),
     }
-    primitive = {"attributes": attributes, "mode": TRIANGLES,
+    primitive = {"attributes": attributes, "mode": TRIANGLES, "material": 0,
                  "indices": b.add(t.triangles.reshape(-1), UNSIGNED_INT, "SCALAR",
                                   target=ELEMENT_ARRAY_BUFFER)}
     skin = {"joints": t.skin_joints.tolist(),
@@ -902,6 +907,7 @@ def _document(t: Template) -> tuple[dict, bytes]:
         "scenes": [{"nodes": np.nonzero(t.node_parents == -1)[0].tolist() + [t.num_nodes]}],
         "nodes": nodes,
         "meshes": [{"name": t.name, "primitives": [primitive]}],
+        "materials": [SKIN_MATERIAL],
         "skins": [skin],
         "accessors": b.accessors,
         "bufferViews": b.views,
