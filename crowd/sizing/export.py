@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import stat
 from dataclasses import dataclass
@@ -57,6 +58,7 @@ from .fit import ACCURACY_MM, KEY_ID, Fit, FitError, fit
 
 CONTACT_MM = 8.0     # a foot is planted while its sole is within this of its lowest height
 SOLE_MM = 10.0       # sole vertices: the foot's vertices within this of its lowest point
+MAX_TARGET_MM = 5000.0  # no body measurement reaches 5 m
 SLIDE_SAMPLES = 240  # frames per clip cycle when measuring foot slide
 GAP_FRACTION = 0.08  # a lift shorter than this share of the cycle does not end a stance
 
@@ -302,7 +304,14 @@ def read_request(spec: str, sex: str | None = None) -> Request:
     for k, v in doc.items():
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise CrowdError(f"{path}: {k}: expected a number of mm, got {v!r}")
-        values[k] = np.array([float(v)])
+        try:
+            mm = float(v)
+        except OverflowError:                    # a JSON integer past float range
+            mm = math.inf
+        if not 0 < mm <= MAX_TARGET_MM:
+            raise CrowdError(f"{path}: {k}: expected mm above 0 and up to {MAX_TARGET_MM:g}, "
+                             f"got {v!r}")
+        values[k] = np.array([mm])
     relative = sorted(k for k in values if k in relative_keys())
     if relative and terms is None:
         raise CrowdError(
