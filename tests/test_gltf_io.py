@@ -812,3 +812,64 @@ def test_shipped_mannequins_read_back_with_pygltflib():
         assert g.accessors[prim.indices].count == ours.triangles.size
         assert len(g.skins[0].joints) == ours.num_joints
         assert sorted(a.name for a in g.animations) == sorted(c.name for c in ours.clips)
+
+
+def _raw_channel(path, clip_name, node):
+    """(times, values) of a node's translation channel as pygltflib reads the file."""
+    g = pygltflib.GLTF2().load(str(path))
+    blob = g.binary_blob()
+
+    def read(index, width):
+        acc = g.accessors[index]
+        view = g.bufferViews[acc.bufferView]
+        start = (view.byteOffset or 0) + (acc.byteOffset or 0)
+        return np.frombuffer(blob, np.float32, acc.count * width, start).reshape(acc.count,
+                                                                                width)
+
+    anim = next(a for a in g.animations if a.name == clip_name)
+    ch = next(c for c in anim.channels if c.target.node == node and c.target.path ==
+              "translation")
+    sampler = anim.samplers[ch.sampler]
+    return read(sampler.input, 1)[:, 0], read(sampler.output, 3), anim.extras
+
+
+def test_a_walk_is_written_to_loop_in_place_and_read_back_with_its_stride(tmp_path):
+    """glTF players loop clips: a walk's root motion would jump the walker back a stride
+    each loop. Written, the root's translation ends where it starts (pygltflib reads it so)
+    and the stride rides in the animation's extras; read by us, the clip is the template's
+    again (the crowd walks on). With root_motion=True the file keeps it as it is."""
+    from crowd.exchange.resources import default_template_path
+    from crowd.motion.pose import bake_clips, root_motion_node
+
+    t = load(default_template_path("female"))
+    walk = t.clip("walk")
+    root = root_motion_node(t, walk)
+    stride = bake_clips(t, ["walk"]).stride[0]
+    assert np.linalg.norm(stride) > 0.5
+    save(t, tmp_path / "a.glb")
+    times, values, extras = _raw_channel(tmp_path / "a.glb", "walk", root)
+    np.testing.assert_allclose(values[-1], values[0], atol=1e-6)
+    np.testing.assert_allclose(extras["crowd_root_motion"]["stride"], stride, atol=1e-6)
+    assert extras["crowd_root_motion"]["node"] == root
+    u = load(tmp_path / "a.glb")
+    mine = next(c for c in walk.channels if c.node == root and c.path == "translation")
+    back = next(c for c in u.clip("walk").channels if c.node == root and c.path ==
+                "translation")
+    np.testing.assert_allclose(back.values, mine.values, atol=2e-6)
+    np.testing.assert_allclose(bake_clips(u, ["walk"]).stride[0], stride, atol=2e-6)
+    idle = next(a for a in pygltflib.GLTF2().load(str(tmp_path / "a.glb")).animations
+                if a.name == "idle")
+    assert not idle.extras                       # a clip in place carries nothing
+    save(t, tmp_path / "b.glb", root_motion=True)
+    times, values, extras = _raw_channel(tmp_path / "b.glb", "walk", root)
+    np.testing.assert_allclose(values[-1] - values[0], stride, atol=1e-6)
+    assert not extras
+
+
+@pytest.mark.parametrize("motion", [{"node": 99, "stride": [1, 0, 0]}, {"node": 1},
+                                    {"node": 1, "stride": [1e9, 0, 0]}, "fast"])
+def test_root_motion_extras_that_cannot_be_put_back(tmp_path, motion):
+    m = Gltf()
+    m.doc["animations"][0]["extras"] = {"crowd_root_motion": motion}
+    err = _error(tmp_path, m)
+    assert err.field.startswith("animations[0].extras.crowd_root_motion")

@@ -183,13 +183,13 @@ def cmd_fit(args: argparse.Namespace) -> int:
                              "--out/--report")
         print(f"fitting {len(request.ids)} people to {args.template}")
         index = write_avatars(args.template, request, args.out_dir,
-                              best_effort=args.best_effort)
+                              best_effort=args.best_effort, root_motion=args.root_motion)
         print(f"wrote {len(request.ids)} avatars and reports, and {index}")
         return 0
     if not args.out:
         raise CrowdError("--out FILE.glb is needed (or --out-dir DIR for a CSV of people)")
     doc = write_avatar(args.template, request, args.out, report_path=args.report,
-                       best_effort=args.best_effort)
+                       best_effort=args.best_effort, root_motion=args.root_motion)
     print(f"wrote {doc['out']}" + (f" and {args.report}" if args.report else "")
           + f" (measured {doc['measured']})")
     missed = []
@@ -358,6 +358,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--best-effort", action="store_true",
                    help="write the nearest body with per-key residuals instead of failing on "
                         "unreachable or contradictory targets")
+    p.add_argument("--root-motion", action="store_true",
+                   help="write the walk with its root motion (a looping glTF player then "
+                        "jumps the walker back each loop); by default clips loop in place and "
+                        "the stride is kept in the animation's extras, which crowd reads")
     p.set_defaults(func=cmd_fit)
     p = sub.add_parser("sample", help="sample people's target measurements from a survey")
     p.add_argument("--count", type=_natural(1), required=True)

@@ -30,6 +30,7 @@ from crowd.errors import GltfError
 from crowd.exchange.io_util import atomic_write_bytes, read_regular
 from crowd.mesh import vertex_normals
 from crowd.motion.animation import rest_pose
+from crowd.motion.pose import STILL_STRIDE, root_motion_node
 from crowd.motion.skinning import cofactor3, global_matrices, local_matrices
 from crowd.template import INTERPOLATIONS, PATH_WIDTH, PATHS, Channel, Clip, Template
 from crowd.transforms import decompose_trs, from_gltf, to_gltf, transform_points, trs_matrix
@@ -42,6 +43,7 @@ UNIT_QUATERNION_TOL = 0.05
 # (linear base colour), as rough as skin looks.
 SKIN_MATERIAL = {"name": "skin", "pbrMetallicRoughness": {
     "baseColorFactor": [0.80, 0.58, 0.47, 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.6}}
+ROOT_MOTION_EXTRA = "crowd_root_motion"  # an animation's extras: the stride taken out of it
 MAX_FILE_BYTES = 1 << 30  # bytes; a .glb, .gltf or .bin file larger than this is refused unread
 MAX_ELEMENTS = 1 << 26  # elements of an accessor with no bufferView (zeros plus sparse values)
 WEIGHT_SUM_TOL = 1e-5  # |sum of a vertex's weights - 1| above which it counts as unnormalised
@@ -701,9 +703,51 @@ def _clips(r: _Reader, new_index: dict[int, int], num_nodes: int) -> tuple[list[
                 values = values.reshape(times.size, 3, width)
             out.append(Channel(new_index[node], path, interpolation, times.astype(np.float32),
                                values.astype(np.float32)))
+        _restore_root_motion(r, anim, afield, out, new_index)
         name = anim.get("name")
         clips.append(Clip(name if isinstance(name, str) and name else f"animation_{a}", out))
     return clips, ignored
+
+
+def _ramp(channel: Channel, stride: np.ndarray, sign: float) -> Channel:
+    """The channel with sign * stride * (t - t0) / (t1 - t0) added over its keys (and its
+    rate to CUBICSPLINE tangents): root motion taken out (-1) or put back (+1)."""
+    t = channel.times.astype(np.float64)
+    span = float(t[-1] - t[0])
+    ramp = sign * np.outer((t - t[0]) / span, stride)
+    values = channel.values.astype(np.float64)
+    if channel.interpolation == "CUBICSPLINE":
+        values[:, 1] += ramp
+        values[:, 0] += sign * stride / span
+        values[:, 2] += sign * stride / span
+    else:
+        values += ramp
+    return Channel(channel.node, channel.path, channel.interpolation, channel.times,
+                   values.astype(np.float32))
+
+
+def _restore_root_motion(r: _Reader, anim: dict, afield: str, channels: list[Channel],
+                         new_index: dict[int, int]) -> None:
+    """A clip written to loop in place (`save`) carries its root motion in its extras:
+    {"crowd_root_motion": {"node": n, "stride": [x, y, z]}}; put it back on n's translation."""
+    extras = anim.get("extras")
+    motion = extras.get(ROOT_MOTION_EXTRA) if isinstance(extras, dict) else None
+    if motion is None:
+        return
+    field = f"{afield}.extras.{ROOT_MOTION_EXTRA}"
+    node = motion.get("node") if isinstance(motion, dict) else None
+    stride = r.numbers(motion, "stride", field, 3, None) if isinstance(motion, dict) else None
+    if not _is_int(node) or node not in new_index:
+        raise r.fail(field, f"expected {{'node': a kept node's index, 'stride': [x, y, z]}}, "
+                            f"got {motion!r:.80}")
+    if np.abs(stride).max() > MAX_METRES:
+        raise r.fail(f"{field}.stride", f"{stride.tolist()}: more than {MAX_METRES:g} m a loop")
+    k = next((i for i, ch in enumerate(channels)
+              if ch.node == new_index[node] and ch.path == "translation"), None)
+    if k is None or channels[k].times.size < 2:
+        raise r.fail(field, f"node {node} has no translation channel with two keys or more "
+                            "to carry the stride")
+    channels[k] = _ramp(channels[k], stride, +1.0)
 
 
 def load(path: str | os.PathLike, *, strict: bool = False) -> Template:
@@ -855,8 +899,23 @@ class _BinWriter:
         return len(self.accessors) - 1
 
 
-def _document(t: Template) -> tuple[dict, bytes]:
-    """The glTF JSON and BIN chunk for a checked template."""
+def _root_motion_channel(t: Template, clip: Clip) -> tuple[int, np.ndarray] | None:
+    """(index in clip.channels, stride (3,)) of the clip's root-motion translation, or None
+    when it loops in place (the stride under STILL_STRIDE) or has none."""
+    root = root_motion_node(t, clip)
+    k = next((i for i, ch in enumerate(clip.channels)
+              if ch.node == root and ch.path == "translation"), None)
+    if k is None or clip.channels[k].times.size < 2:
+        return None
+    values = clip.channels[k].values.astype(np.float64)
+    keys = values[:, 1] if clip.channels[k].interpolation == "CUBICSPLINE" else values
+    stride = keys[-1] - keys[0]
+    return (k, stride) if np.linalg.norm(stride) >= STILL_STRIDE else None
+
+
+def _document(t: Template, root_motion: bool = False) -> tuple[dict, bytes]:
+    """The glTF JSON and BIN chunk for a checked template (clips in place unless
+    `root_motion`: see `save`)."""
     b = _BinWriter()
     nodes = []
     for i in range(t.num_nodes):
@@ -890,8 +949,13 @@ def _document(t: Template) -> tuple[dict, bytes]:
             warnings.warn(f"{t.name}: clip {clip.name!r} has no channels; glTF cannot hold an "
                           "empty animation, so it is not written", GltfWarning, stacklevel=3)
             continue
-        samplers, channels = [], []
-        for ch in clip.channels:
+        samplers, channels, extras = [], [], {}
+        moving = None if root_motion else _root_motion_channel(t, clip)
+        for k, ch in enumerate(clip.channels):
+            if moving is not None and k == moving[0]:
+                ch = _ramp(ch, moving[1], -1.0)
+                extras = {ROOT_MOTION_EXTRA: {"node": int(ch.node),
+                                              "stride": [float(x) for x in moving[1]]}}
             width = PATH_WIDTH[ch.path]
             samplers.append({
                 "input": b.add(ch.times, FLOAT, "SCALAR", bounds=True),
@@ -900,7 +964,8 @@ def _document(t: Template) -> tuple[dict, bytes]:
             })
             channels.append({"sampler": len(samplers) - 1,
                              "target": {"node": ch.node, "path": ch.path}})
-        animations.append({"name": clip.name, "samplers": samplers, "channels": channels})
+        animations.append({"name": clip.name, "samplers": samplers, "channels": channels,
+                           **({"extras": extras} if extras else {})})
     doc = {
         "asset": {"version": "2.0", "generator": f"crowd {__version__}"},
         "scene": 0,
@@ -936,8 +1001,14 @@ def _check_savable(t: Template) -> None:
             raise ValueError(f"{t.name}: {what} has NaN or infinite values")
 
 
-def save(template: Template, path: str | os.PathLike) -> None:
+def save(template: Template, path: str | os.PathLike, root_motion: bool = False) -> None:
     """Write `template` as a binary glTF (.glb) that `load` reads back unchanged.
+
+    A clip with root motion (its shallowest translated node gains a stride per loop, as
+    `crowd.motion.pose` finds it) is written to loop in place, as glTF players loop clips:
+    the stride taken out of that translation, key by key in proportion to time, and kept in
+    the animation's extras ({"crowd_root_motion": {"node", "stride"}}), from which `load` puts
+    it back. With `root_motion`, clips are written as they are.
 
     One mesh node carries the skin; the scene's roots are the template's root nodes and that
     node. POSITION gets its min/max, joints are unsigned short, weights float, indices unsigned
@@ -954,7 +1025,7 @@ def save(template: Template, path: str | os.PathLike) -> None:
     if path.suffix.lower() != ".glb":
         raise ValueError(f"{path}: save writes binary glTF; the name must end in .glb")
     _check_savable(template)
-    doc, blob = _document(template)
+    doc, blob = _document(template, root_motion)
     try:
         text = json.dumps(doc, separators=(",", ":"), allow_nan=False).encode("utf-8")
     except (TypeError, ValueError) as exc:

@@ -53,7 +53,7 @@ class BakedClips:
     names: list[str]
 
 
-def _root_motion_node(template: Template, clip) -> int:
+def root_motion_node(template: Template, clip) -> int:
     """The shallowest node with a translation channel, or -1."""
     depth = np.zeros(template.num_nodes, dtype=int)
     for m, p in enumerate(template.node_parents):
@@ -81,7 +81,7 @@ def bake_clips(template: Template, names: list[str] | None = None,
         parts_t.append(pose.translations)
         parts_r.append(pose.rotations)
         parts_s.append(pose.scales)
-        root = _root_motion_node(template, clip)
+        root = root_motion_node(template, clip)
         stride = np.zeros(3)
         if root >= 0:
             stride = pose.translations[-1, root] - pose.translations[0, root]

@@ -392,7 +392,8 @@ def report(fitted: Fit, i: int, achieved: np.ndarray, model: BodyModel, body: Te
 
 
 def _written(model: BodyModel, fitted: Fit, i: int, out: Path, completed: list,
-             best_effort: bool, extra: dict, stage: Path | None = None) -> dict:
+             best_effort: bool, extra: dict, stage: Path | None = None,
+             root_motion: bool = False) -> dict:
     """Write body i of a fit as the avatar `out` (or, with `stage`, there, for the caller to
     move to `out` once everything else is written) and make its report: a fresh analysis of
     the file as written (its own rig, segments and slices, knowing nothing of the template or
@@ -401,7 +402,7 @@ def _written(model: BodyModel, fitted: Fit, i: int, out: Path, completed: list,
     evaluated on it, and says so."""
     tpl = model.template
     body = avatar(model, fitted.params[i], name=f"{tpl.name} fitted")
-    gltf_io.save(body, stage or out)
+    gltf_io.save(body, stage or out, root_motion=root_motion)
     written = gltf_io.load(stage or out)
     if written.num_vertices != tpl.num_vertices:
         raise CrowdError(f"{out}: read back {written.num_vertices} vertices, wrote "
@@ -433,10 +434,12 @@ def _refuse_overwrite(template: Path, *paths) -> None:
 
 
 def write_avatar(template: str | Path, request: Request, out: str | Path,
-                 report_path: str | Path | None = None, best_effort: bool = False) -> dict:
+                 report_path: str | Path | None = None, best_effort: bool = False,
+                 root_motion: bool = False) -> dict:
     """Fit the template at `template` to one person's `request` (the keys not given predicted
     from the survey, `request_targets`), write the avatar .glb at `out` (atomically) and,
-    with report_path, the JSON report; returns the report.
+    with report_path, the JSON report; returns the report. Its clips loop in place (the
+    stride in their extras, `gltf_io.save`) unless `root_motion`.
 
     Raises CrowdError when `out` (or the report) would overwrite the template, FitError for bad
     or unreachable requested targets (unless best_effort).
@@ -459,7 +462,8 @@ def write_avatar(template: str | Path, request: Request, out: str | Path,
     make_folder(out.parent, out)
     stage = out.with_name(f".{out.stem}.pending.glb")
     try:
-        doc = _written(model, fitted, 0, out, completed, best_effort, {}, stage=stage)
+        doc = _written(model, fitted, 0, out, completed, best_effort, {}, stage=stage,
+                       root_motion=root_motion)
         with contextlib.suppress(FileNotFoundError):
             os.chmod(stage, stat.S_IMODE(os.stat(out).st_mode))   # a file replaced keeps its mode
         if report_path is not None:
@@ -472,7 +476,7 @@ def write_avatar(template: str | Path, request: Request, out: str | Path,
 
 
 def write_avatars(template: str | Path, request: Request, out_dir: str | Path,
-                  best_effort: bool = False, log=print) -> Path:
+                  best_effort: bool = False, root_motion: bool = False, log=print) -> Path:
     """Fit every person of `request` to the template in one batch and write, in `out_dir`,
     `<id>.glb` and `<id>.json` (its report, as `write_avatar`'s) per person and `index.csv`
     (id, sex, files, converged, the largest requested error); returns the index's path.
@@ -488,7 +492,8 @@ def write_avatars(template: str | Path, request: Request, out_dir: str | Path,
         name = "".join(c if c.isalnum() or c in "-_." else "_" for c in str(pid)) or str(i)
         out, rep = out_dir / f"{name}.glb", out_dir / f"{name}.json"
         _refuse_overwrite(template, ("--out-dir", out), ("--out-dir", rep))
-        doc = _written(model, fitted, i, out, completed, True, {"id": str(pid)})
+        doc = _written(model, fitted, i, out, completed, True, {"id": str(pid)},
+                       root_motion=root_motion)
         atomic_write_text(rep, json.dumps(doc, indent=2) + "\n")
         lines.append(f"{pid},{doc['sex']},{out.name},{rep.name},{doc['converged']},"
                      f"{doc['max_error_mm']}")
