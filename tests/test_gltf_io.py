@@ -873,3 +873,61 @@ def test_root_motion_extras_that_cannot_be_put_back(tmp_path, motion):
     m.doc["animations"][0]["extras"] = {"crowd_root_motion": motion}
     err = _error(tmp_path, m)
     assert err.field.startswith("animations[0].extras.crowd_root_motion")
+
+
+def _glb_parts(path):
+    data = path.read_bytes()
+    n = int.from_bytes(data[12:16], "little")
+    return json.loads(data[20:20 + n]), bytearray(data[20 + n + 8:])
+
+
+def _glb(path, doc, blob):
+    text = json.dumps(doc).encode()
+    text += b" " * (-len(text) % 4)
+    blob = bytes(blob) + b"\0" * (-len(blob) % 4)
+    body = (len(text).to_bytes(4, "little") + b"JSON" + text
+            + len(blob).to_bytes(4, "little") + b"BIN\0" + blob)
+    path.write_bytes(b"glTF" + (2).to_bytes(4, "little") + (12 + len(body)).to_bytes(4, "little")
+                     + body)
+    return path
+
+
+def test_a_quantized_template_reads_as_the_original(tmp_path):
+    """KHR_mesh_quantization as glTF optimisers write it for a skinned mesh: positions as
+    normalised unsigned shorts over the body's box, the dequantization folded into the
+    inverse binds. Read, the body is where the float original has it (within one step of
+    the quantization grid) and skins the same."""
+    from crowd.exchange.resources import default_template_path
+    from crowd.motion.skinning import pose_template
+    from crowd.transforms import trs_matrix
+
+    t = load(default_template_path("female"))
+    lo, hi = t.positions.min(axis=0).astype(np.float64), t.positions.max(axis=0)
+    extent = hi - lo
+    q = np.round((t.positions - lo) / extent * 65535).astype(np.uint16)
+    d = trs_matrix(lo, np.array([0.0, 0.0, 0.0, 1.0]), extent)     # unit box -> metres
+    u = copy.copy(t)
+    u.positions = (q / 65535.0).astype(np.float32)
+    u.inverse_bind = (t.inverse_bind.astype(np.float64) @ d).astype(np.float32)
+    save(u, tmp_path / "f.glb")
+    doc, blob = _glb_parts(tmp_path / "f.glb")
+    start = len(blob)
+    blob += q.tobytes() + b"\0" * (-q.nbytes % 4)
+    doc["bufferViews"].append({"buffer": 0, "byteOffset": start, "byteLength": q.nbytes,
+                               "target": 34962})
+    prim = doc["meshes"][0]["primitives"][0]
+    prim["attributes"]["POSITION"] = len(doc["accessors"])
+    doc["accessors"].append({"bufferView": len(doc["bufferViews"]) - 1, "componentType": 5123,
+                             "normalized": True, "count": int(q.shape[0]), "type": "VEC3",
+                             "min": q.min(axis=0).tolist(), "max": q.max(axis=0).tolist()})
+    doc["buffers"][0]["byteLength"] = len(blob) + (-len(blob) % 4)
+    plain = dict(doc)
+    doc["extensionsUsed"] = doc["extensionsRequired"] = ["KHR_mesh_quantization"]
+    got = load(_glb(tmp_path / "q.glb", doc, blob))
+    step = float(extent.max()) / 65535
+    assert np.abs(got.positions - t.positions).max() <= step
+    a = pose_template(t, "walk", np.array([0.4])).positions
+    b = pose_template(got, "walk", np.array([0.4])).positions
+    assert np.abs(a - b).max() <= 2 * step
+    with pytest.raises(GltfError, match="POSITION needs float; got normalised unsigned short"):
+        load(_glb(tmp_path / "p.glb", plain, blob))      # integers without the extension

@@ -73,6 +73,14 @@ _JOINT = {(UNSIGNED_BYTE, False), (UNSIGNED_SHORT, False)}
 _WEIGHT = {(FLOAT, False), (UNSIGNED_BYTE, True), (UNSIGNED_SHORT, True)}
 _ROTATION = {(FLOAT, False), (BYTE, True), (UNSIGNED_BYTE, True), (SHORT, True),
              (UNSIGNED_SHORT, True)}
+# KHR_mesh_quantization (what glTF optimisers such as gltf-transform's `quantize` write):
+# integer positions, normalised or not, and normalised integer normals. A skinned mesh's
+# dequantization rides in its inverse binds, which `_bake_rest_transform` then takes out.
+QUANTIZATION = "KHR_mesh_quantization"
+_QUANTIZED_POSITION = _FLOAT | {(c, n) for c in (BYTE, UNSIGNED_BYTE, SHORT, UNSIGNED_SHORT)
+                                for n in (False, True)}
+_QUANTIZED_NORMAL = _FLOAT | {(BYTE, True), (SHORT, True)}
+IMPLEMENTED_EXTENSIONS = {QUANTIZATION}
 
 
 class GltfWarning(UserWarning):
@@ -119,9 +127,17 @@ class _Reader:
         if not (isinstance(version, str) and version.startswith("2.")):
             raise self.fail("asset.version", f"{version!r}, expected '2.0'")
         required = doc.get("extensionsRequired", [])
-        if required:
-            raise self.fail("extensionsRequired", f"{required}: no extension is implemented, "
-                                                  "and the file cannot be read without these")
+        if not isinstance(required, list):
+            raise self.fail("extensionsRequired", f"expected an array, got {required!r:.60}")
+        missing = [e for e in required if e not in IMPLEMENTED_EXTENSIONS]
+        if missing:
+            raise self.fail("extensionsRequired", f"{missing}: not implemented (only "
+                                                  f"{', '.join(sorted(IMPLEMENTED_EXTENSIONS))}"
+                                                  "), and the file cannot be read without "
+                                                  "these")
+        used = doc.get("extensionsUsed", [])
+        self.quantized = QUANTIZATION in required or (isinstance(used, list)
+                                                       and QUANTIZATION in used)
 
     def fail(self, field: str, message: str) -> GltfError:
         return GltfError(self.path, field, message)
@@ -411,10 +427,12 @@ def _primitive(r: _Reader, prim, field: str, num_joints: int, skin_field: str) -
         if name not in attrs:
             raise r.fail(f"{afield}.{name}", "missing; a skinned primitive needs POSITION, "
                                              "JOINTS_0 and WEIGHTS_0")
-    positions = r.accessor(attrs["POSITION"], f"{afield}.POSITION", ("VEC3",), _FLOAT)
+    positions = r.accessor(attrs["POSITION"], f"{afield}.POSITION", ("VEC3",),
+                           _QUANTIZED_POSITION if r.quantized else _FLOAT)
     _finite(r, positions, f"{afield}.POSITION", "vertices")
+    # Quantized units are no metres until the inverse binds scale them (checked in load).
     far = np.nonzero(np.abs(positions).max(axis=1) > MAX_METRES)[0] if positions.size else []
-    if len(far):
+    if len(far) and not r.quantized:
         raise r.fail(f"{afield}.POSITION", f"{len(far)} vertices lie farther than "
                                            f"{MAX_METRES:g} from the origin (first: {far[0]}, "
                                            f"{positions[far[0]].tolist()}); not a body's")
@@ -429,7 +447,7 @@ def _primitive(r: _Reader, prim, field: str, num_joints: int, skin_field: str) -
 
     normals = None
     if "NORMAL" in attrs:
-        normals = attribute("NORMAL", ("VEC3",), _FLOAT)
+        normals = attribute("NORMAL", ("VEC3",), _QUANTIZED_NORMAL if r.quantized else _FLOAT)
         _finite(r, normals, f"{afield}.NORMAL", "normals")
 
     joint_sets, weight_sets = [], []
@@ -840,6 +858,10 @@ def load(path: str | os.PathLike, *, strict: bool = False) -> Template:
         extras=dict(extras) if isinstance(extras, dict) else {},
     )
     _bake_rest_transform(template)
+    if r.quantized and template.positions.size and \
+            float(np.abs(template.positions).max()) > MAX_METRES:
+        raise r.fail("meshes", f"dequantized, vertices lie farther than {MAX_METRES:g} m from "
+                               "the origin; not a body's")
     template.check()
     return template
 
