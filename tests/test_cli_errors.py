@@ -131,7 +131,7 @@ def _cases(tmp_path: Path) -> dict[str, list[str]]:
         "a FIFO of targets": ["fit", str(FEMALE), "--targets", str(tmp_path / "fifo.csv"),
                               "--out", str(out / "a.glb")],
         "endless roles": ["measure", str(FEMALE), "--roles", "/dev/zero"],
-        "report under a file": ["fit", str(FEMALE), "--targets", "ansur2:female:10037",
+        "report under a file": ["fit", str(FEMALE), "--targets", str(targets),
                                 "--out", str(out / "a.glb"), "--report", str(FEMALE) + "/r.json"],
         "ten million instances": ["render", "--scene", str(SCENES / "small.toml"),
                                   "--instances", "10000000", "--out", str(out / "c.png")],
@@ -209,8 +209,13 @@ def test_a_fit_that_cannot_write_its_report_writes_nothing(tmp_path, monkeypatch
     avatar it replaces keeps its mode."""
     from crowd.sizing import export
 
+    targets = tmp_path / "in" / "t.json"
+    targets.parent.mkdir()
+    targets.write_text(json.dumps({"body_height": 1650.0}))
+    tmp_path = tmp_path / "out"
+    tmp_path.mkdir()
     out, report = tmp_path / "a.glb", tmp_path / "a.json"
-    argv = ["fit", str(FEMALE), "--targets", "ansur2:female:10037", "--out", str(out),
+    argv = ["fit", str(FEMALE), "--targets", str(targets), "--out", str(out),
             "--report", str(report)]
 
     def fail(path, text):
