@@ -59,6 +59,16 @@ def _replace(doc, path, value):
     return out
 
 
+def _loads_or_names(file: Path) -> None:
+    """load(file) works, or raises a CrowdError that names the file."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GltfWarning)
+        try:
+            load(file)
+        except CrowdError as exc:
+            assert str(file) in str(exc)
+
+
 GLTF = Gltf()
 GLTF_PATHS = [p for p, _ in _paths(GLTF.doc) if p and p[0] != "buffers"]
 
@@ -70,13 +80,7 @@ GLTF_PATHS = [p for p, _ in _paths(GLTF.doc) if p and p[0] != "buffers"]
 def test_a_gltf_with_any_field_replaced_reads_or_fails_cleanly(tmp_path, path, value):
     m = copy.copy(GLTF)
     m.doc = _replace(GLTF.doc, path, value)
-    file = m.write(tmp_path)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", GltfWarning)
-        try:
-            load(file)
-        except CrowdError as exc:
-            assert str(file) in str(exc)
+    _loads_or_names(m.write(tmp_path))
 
 
 @FUZZ
@@ -92,12 +96,7 @@ def test_a_glb_with_bytes_overwritten_reads_or_fails_cleanly(tmp_path, junk, whe
     data[at:at + len(junk)] = junk
     bad = tmp_path / "bad.glb"
     bad.write_bytes(bytes(data))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", GltfWarning)
-        try:
-            load(bad)
-        except CrowdError as exc:
-            assert str(bad) in str(exc)
+    _loads_or_names(bad)
 
 
 KEYS = ["body_height", "hip_girth", "waist_girth", "inside_leg", "terms", "sex", ""]
