@@ -1,31 +1,17 @@
 """Populations of body measurements: ANSUR II women and men, and the paper's Table 2.
 
-Sources
--------
-`ansur2` — a Gaussian copula fitted to the public ANSUR II data (Gordon et al. 2014), per sex:
-every key's own distribution is the survey's empirical one (201 quantiles, so skewed girths
-stay skewed and no sample leaves the survey's [min, max]), and the keys are tied together by
-the correlation of their normal scores (a real body, not 21 independent dice). A plain
-multivariate normal would put a 2.5 m woman or a negative girth in every few thousand samples
-and cannot hold the girths' right skew; the copula does both at the cost of 21 x 201 numbers.
-The model is computed by `tools/ansur_stats.py` into `crowd/data/ansur2_stats.json`.
+Entry points: `sample_population(count, sex, source, seed)` -> Population (keys, (N, K) mm,
+sex); `predict(model, given)` (the keys not given, conditional on those given);
+`ansur2_subject(sex, id)`; `to_template` / `from_template` (survey terms <-> a template's, for
+the relative keys); `read_people_csv`, `write_csv`; `percentiles`, `survey_warnings`.
 
-Keys follow `crowd.analysis.catalogue.LANDMARKS`, which names the ANSUR II variable behind
-each (some are differences, e.g. waist_knee_length = waistheightomphalion -
-kneeheightmidpatella). Two keys have no ANSUR II variable — knee_girth and scye_length — so
-`ansur2` samples leave them out and a fitted body keeps them as its other measurements make
-them. The crotch curves and the chest
-width measure their variables otherwise than ANSUR did (`Landmark.relative`): samples and
-subjects keep the survey's values, and `to_template` turns them into a template's targets as
-ratios to the survey's mean (the curves: of what they add to the crotch-to-waist rise).
-Weight is sampled alongside (`weight_kg`) for reports (stature is body_height).
-
-`table2` — the paper's Table 2 (ANSUR 1988 women), as the paper uses it: independent normals
-per key, truncated to the table's [min, max]. Its caption says centimetres, but its figures are
-millimetres (a 1629 cm woman is 16 m tall), and its wrist row (mean 790, SD 38, range 673–939)
-cannot be a wrist girth (ANSUR II women: about 155 mm) — it is most likely another variable's
-row pasted in. We keep the table as printed in `TABLE2_AS_PRINTED` and correct the wrist row to
-the ANSUR II female wrist girth's figures in `TABLE2`. Table 2 describes women only.
+Sources: `ansur2`, a Gaussian copula per sex fitted by `tools/ansur_stats.py` into
+`crowd/data/ansur2_stats.json` (each key's empirical distribution, 201 quantiles, tied by
+the correlations of their normal scores); `table2`, the paper's Table 2 (ANSUR 1988 women,
+independent truncated normals), its misprinted wrist row corrected (`TABLE2_AS_PRINTED` keeps
+it as printed). Keys follow `crowd.analysis.catalogue.LANDMARKS`; knee_girth and scye_length
+have no ANSUR II variable and are not sampled. Why a copula, the Table 2 corrections and the
+relative keys' ratios: docs/sizing.md.
 """
 
 from __future__ import annotations

@@ -6,13 +6,9 @@ rest translations and inverse bind matrices, `crowd.sizing.body.adapt_skeleton`)
 template's clips with their translation channels adapted, so any glTF viewer plays the
 template's own joint rotations on the new body.
 
-Root motion (beyond the paper, whose conclusion names foot skating as the open problem): a
-longer-legged body covers more ground per step at the same joint angles. The translation
-channel of the skeleton's root (the pelvis, or a node above it) is therefore scaled about its
-rest value by the leg ratio rho (new / old hip-joint height above the floor): forward travel,
-sway and the vertical bob alike, so stride and speed scale with the legs and the stance foot
-stays put. Other nodes' translation channels keep their animated offsets from the new rest
-translation. `stance_slide` measures what is left of the skating.
+The root's translation channel is scaled about its rest value by the leg ratio (new / old
+hip-joint height), so stride and speed follow the legs and the stance foot stays put
+(docs/sizing.md, "Root motion"); `stance_slide` measures what is left of the skating.
 
 `write_avatar` is `crowd fit`: targets in, .glb and a JSON report out, every achieved value
 measured by a fresh analysis of the file as written (`crowd.analysis.landmarks.analyse`, as
