@@ -145,7 +145,8 @@ def _people_share(view, t: float) -> float:
 def test_a_cut_down_crowd_keeps_its_density_in_view():
     """200 of the plaza's 4,000 at 800x450 (the demo's framing): the people cover at least
     half as much of the frame after 33 s and after 2 min as at 1.6 s (frames 3 and 60 of a
-    window at ~0.5 s a frame); they walked off an empty floor before."""
+    window at ~0.5 s a frame); they walked off an empty floor before. A camera flown away
+    brings them along."""
     from crowd.app.demo import CrowdView
     from crowd.gpu import context
 
@@ -154,8 +155,14 @@ def test_a_cut_down_crowd_keeps_its_density_in_view():
     try:
         shares = [_people_share(view, t) for t in (1.6, 33.0, 120.0)]
         walking = sum(int((g.crowd.lanes() > 0).sum()) for g in view.groups)
+        # The camera flies 60 m off (the fly keys move its target): the crowd comes along.
+        view.orbit.fly(60.0, 0.0, 0.0)
+        alone = _people_share(view, 1.6)
+        view.follow()
+        followed = _people_share(view, 1.6)
     finally:
         view.release()
     assert walking > 100
     assert shares[0] > 0.02, shares
     assert min(shares[1:]) >= 0.5 * shares[0], shares
+    assert alone < 0.1 * shares[0] and followed >= 0.5 * shares[0], (alone, followed)

@@ -189,11 +189,29 @@ class CrowdView:
 
         self.orbit = OrbitCamera.looking(self.scene.camera.eye, self.scene.camera.target,
                                          self.scene.camera.fov)
+        self.centre = None      # where a cut-down crowd walks round (it follows the camera)
         if self.count < self.scene.count:
             spread = max(float(np.linalg.norm(ground_positions(g)[:, [0, 2]]
                                               - self.orbit.target[[0, 2]], axis=1).max())
                          for g in self.groups)
             self.orbit.distance = min(self.orbit.distance, max(6.0, 2.2 * spread + 3.0))
+            self.centre = self.orbit.target.copy()
+
+    def follow(self) -> None:
+        """Bring a cut-down crowd along when the camera's target moves (pan, fly; an orbit
+        keeps it): everyone's place is shifted by that move on the floor, frame by frame, so
+        the crowd stays round the target without a jump (one buffer write per template while
+        the camera moves, no refit)."""
+        if self.centre is None:
+            return
+        shift = self.orbit.target - self.centre
+        shift[1] = 0.0
+        if not shift.any():
+            return
+        for g, p in zip(self.groups, self.pipelines, strict=True):
+            g.crowd.position = g.crowd.position + shift
+            p.update_instances(g.crowd, g.colors)
+        self.centre = self.centre + shift
 
     def populate(self, log=None) -> None:
         """(Re)build every person from the current seed, and frame them."""
@@ -220,6 +238,7 @@ class CrowdView:
     def frame(self, fbo) -> None:
         from ..gpu.passes import draw_frame
 
+        self.follow()
         draw_frame(self.pipelines, self.state.time, self.camera(), fbo)
 
     # -- controls (window-independent names) ---------------------------------------------------
@@ -289,6 +308,7 @@ def run_headless(scene: Path, instances: int | None, seed: int | None, size: tup
     last = None
     for i in range(frames):
         t0 = _time.perf_counter()
+        view.follow()
         rgb = render_frame(view.pipelines, view.state.time, view.camera())
         last = write_png(out_dir / f"frame_{i:04d}.png", rgb)
         view.advance(1 / 30)

@@ -247,6 +247,29 @@ class CrowdGPU:
         """vec4 entries of the output (positions, and as many normals): every chunk's slots."""
         return sum(b[2] for b in self.banks())
 
+    @staticmethod
+    def _instance_records(crowd: Crowd, colors: np.ndarray | None) -> np.ndarray:
+        n = len(crowd)
+        inst = layout.INSTANCE.zeros(n)
+        inst["placement"][:, :3] = crowd.position
+        inst["placement"][:, 3] = crowd.heading
+        inst["timing"][:, 0] = crowd.phase
+        inst["timing"][:, 1] = crowd.speed
+        inst["timing"][:, 2] = crowd.clip
+        inst["extra"][:, 0] = crowd.lanes()
+        inst["extra"][:, 1] = crowd.root_scale if crowd.has_bodies else 1.0
+        inst["color"][:, :3] = colors if colors is not None else 0.6
+        inst["color"][:, 3] = 1.0
+        return inst
+
+    def update_instances(self, crowd: Crowd, colors: np.ndarray | None = None) -> None:
+        """Rewrite the same people's places, headings, timing and colours (one buffer write;
+        their bodies and buffers stay)."""
+        if len(crowd) != self.count:
+            raise ValueError(f"update_instances takes the {self.count} people set_crowd "
+                             f"uploaded, got {len(crowd)}")
+        self.instances.write(self._instance_records(crowd, colors).tobytes())
+
     def set_crowd(self, crowd: Crowd, colors: np.ndarray | None = None,
                   coefficients: np.ndarray | None = None) -> None:
         """Upload N people (replacing any before) and size the per-person buffers.
@@ -259,16 +282,7 @@ class CrowdGPU:
                 (self.model is not None) != (coefficients is not None):
             raise ValueError("a CrowdGPU with a body model needs people with bodies and their "
                              "coefficients; one without takes neither")
-        inst = layout.INSTANCE.zeros(n)
-        inst["placement"][:, :3] = crowd.position
-        inst["placement"][:, 3] = crowd.heading
-        inst["timing"][:, 0] = crowd.phase
-        inst["timing"][:, 1] = crowd.speed
-        inst["timing"][:, 2] = crowd.clip
-        inst["extra"][:, 0] = crowd.lanes()
-        inst["extra"][:, 1] = crowd.root_scale if crowd.has_bodies else 1.0
-        inst["color"][:, :3] = colors if colors is not None else 0.6
-        inst["color"][:, 3] = 1.0
+        inst = self._instance_records(crowd, colors)
         for buf in self._people:
             buf.release()
         per = self._per_person_bytes()
