@@ -760,13 +760,17 @@ def render_frame(pipelines: list[CrowdGPU], time: float, camera: Camera,
     return np.ascontiguousarray(rgb[::-1])
 
 
-@functools.lru_cache(maxsize=4)
 def frame_targets(ctx: moderngl.Context, w: int, h: int, samples: int | None = None
                   ) -> tuple[moderngl.Framebuffer, moderngl.Framebuffer]:
     """The frame a crowd is drawn into (multisampled on a GPU: `samples`, by default what
     `context.frame_samples` picks) and the plain one it resolves to, w x h, cached."""
-    if samples is None:
-        samples, _ = context.frame_samples(ctx)
+    return _frame_targets(ctx, w, h, context.frame_samples(ctx)[0] if samples is None
+                          else samples)
+
+
+@functools.lru_cache(maxsize=4)
+def _frame_targets(ctx: moderngl.Context, w: int, h: int, samples: int
+                   ) -> tuple[moderngl.Framebuffer, moderngl.Framebuffer]:
     # Kept alive, as in offscreen.py: releasing a bound framebuffer trips the next one.
     ms = ctx.framebuffer([ctx.renderbuffer((w, h), 4, samples=samples)],
                          ctx.depth_renderbuffer((w, h), samples=samples))
